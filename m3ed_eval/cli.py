@@ -25,6 +25,15 @@ def cli(ctx: click.Context, debug: bool, quiet: bool) -> None:
     ctx.obj["quiet"] = quiet
 
 
+# --- info / synth commands (datasets): insert below this line ---
+
+
+# --- run / batch commands (pipeline): insert below this line ---
+
+
+# --- convert command (rosbag): insert below this line ---
+
+
 def _debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv
 

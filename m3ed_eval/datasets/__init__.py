@@ -1,0 +1,43 @@
+"""Data sources that yield `Scan`s: M3ED HDF5 files and ROS bags, behind one `open_dataset`.
+
+Every source has the same interface: iterate for Scans, `len()`, `.info`, `.skipped`, `.name`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import InputError
+from .scan import Scan
+
+__all__ = ["Scan", "open_dataset", "is_rosbag"]
+
+
+def is_rosbag(path: str | Path) -> bool:
+    """A ROS 1 `.bag` file, a ROS 2 bag folder (metadata.yaml) or a single `.mcap`/`.db3` file."""
+    p = Path(path)
+    if p.is_dir():
+        return (p / "metadata.yaml").exists()
+    return p.suffix in {".bag", ".mcap", ".db3"}
+
+
+def open_dataset(path: str | Path, **options):
+    """Open `path` with the reader its kind calls for; `options` are the reader's keywords.
+
+    M3ED readers take pose_path, deskew, start, stop, step; bag readers also take lidar_topic,
+    pose_topic, world_frame, extrinsic. Options a reader does not know are an InputError.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or directory")
+    if is_rosbag(p):
+        from .rosbag import RosbagDataset
+
+        return RosbagDataset(p, **options)
+    bag_only = {k for k in ("lidar_topic", "pose_topic", "world_frame", "extrinsic") if options.get(k) is not None}
+    if bag_only:
+        raise InputError(f"{p}: option(s) {', '.join(sorted(bag_only))} only apply to ROS bags")
+    for k in ("lidar_topic", "pose_topic", "world_frame", "extrinsic"):
+        options.pop(k, None)
+    from .m3ed import M3EDDataset
+
+    return M3EDDataset(p, **options)
