@@ -1,0 +1,70 @@
+"""Range noise applied to the realized scan before integration: none, gaussian or impulse.
+
+Also the per-scan random streams, so a scan's noise and ray sample never depend on run splitting.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+NOISE_KINDS = ("none", "gaussian", "impulse")
+
+# Fixed stream ids inside SeedSequence([seed, scan_index, stream]); never renumber them, or
+# every published run changes.
+RAY_SAMPLE_STREAM = 0
+NOISE_STREAM = 1
+
+# Smallest range a noisy return may take. Gaussian noise can (at 8 sigma with the default
+# fraction) push a range below zero; we clip rather than redraw so the number of random draws,
+# and with it every later draw, does not depend on the data. 1 mm is the sensor's range step.
+MIN_NOISY_RANGE_M = 1e-3
+
+
+def scan_rng(seed: int, scan_index: int, stream: int) -> np.random.Generator:
+    """The generator for one (seed, scan, purpose): independent of any other scan's draws."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), int(scan_index), int(stream)])))
+
+
+def check_noise_params(gaussian_frac: float, impulse_prob: float, impulse_low: float, impulse_high: float) -> None:
+    """InputError naming the option when a noise parameter is outside its meaningful range."""
+    if not np.isfinite(gaussian_frac) or gaussian_frac < 0:
+        raise InputError(f"--gaussian-frac {gaussian_frac}: expected a finite value >= 0")
+    if not 0.0 <= impulse_prob <= 1.0:
+        raise InputError(f"--impulse-prob {impulse_prob}: expected a probability in [0, 1]")
+    if not (np.isfinite(impulse_low) and impulse_low > 0):
+        raise InputError(f"--impulse-low {impulse_low}: expected a finite factor > 0 (ranges stay positive)")
+    if not (np.isfinite(impulse_high) and impulse_high >= impulse_low):
+        raise InputError(f"--impulse-high {impulse_high}: expected a finite factor >= --impulse-low {impulse_low}")
+
+
+def apply_noise(
+    range_m: np.ndarray,
+    kind: str,
+    rng: np.random.Generator,
+    gaussian_frac: float = 0.125,
+    impulse_prob: float = 0.5,
+    impulse_low: float = 1.0 / 3.0,
+    impulse_high: float = 5.0 / 3.0,
+) -> np.ndarray:
+    """Noisy copy of the ranges (h, w) in metres; 0 (no return) stays 0, returns stay > 0.
+
+    gaussian: r + N(0, (gaussian_frac * r)^2), clipped at MIN_NOISY_RANGE_M.
+    impulse: with probability impulse_prob, r is replaced by r * U(impulse_low, impulse_high).
+    Draws are made for every pixel, returns or not, so a pixel's noise does not depend on
+    which other pixels returned.
+    """
+    range_m = np.asarray(range_m, dtype=np.float64)
+    if kind not in NOISE_KINDS:
+        raise InputError(f"--noise {kind}: unknown noise type, expected one of {', '.join(NOISE_KINDS)}")
+    returned = range_m > 0
+    if kind == "none":
+        return range_m.copy()
+    if kind == "gaussian":
+        noisy = range_m + gaussian_frac * range_m * rng.standard_normal(range_m.shape)
+        noisy = np.maximum(noisy, MIN_NOISY_RANGE_M)
+    else:
+        hit = rng.random(range_m.shape) < impulse_prob
+        factor = rng.uniform(impulse_low, impulse_high, range_m.shape)
+        noisy = np.where(hit, range_m * factor, range_m)
+    return np.where(returned, noisy, 0.0)
