@@ -1,0 +1,532 @@
+"""Numba kernels of the occupancy map: OctoMap-exact voxel walk, block hash table, updates, gains.
+
+Everything here works on flat numpy arrays owned by `OccupancyMap`; no Python objects in loops.
+"""
+import numpy as np
+from numba import njit
+
+BLOCK_SHIFT = 3                      # 8 x 8 x 8 voxels per block
+BLOCK_SIDE = 1 << BLOCK_SHIFT
+BLOCK_VOXELS = BLOCK_SIDE ** 3
+BLOCK_MASK = BLOCK_SIDE - 1
+KEY_BITS = 21                        # bits per axis of a packed block key
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+# voxel indices must stay inside what a packed block key can hold (+-2^23 voxels per axis)
+VOXEL_INDEX_LIMIT = KEY_OFFSET << BLOCK_SHIFT
+EMPTY = -1
+
+# ray kinds decided by classify_rays
+KIND_HIT = 0          # return in (min_range, max_range]: free run + occupied end voxel
+KIND_FREE = 1         # beyond max range (or a free no-return ray): free run only
+KIND_NONFINITE = 2
+KIND_TOO_SHORT = 3    # range <= min_range, including zero-length rays
+KIND_OUT_OF_BOUNDS = 4
+
+# statuses returned by resumable kernels
+DONE = 0
+NEED_BLOCKS = 1
+NEED_TOUCHED = 2
+
+_HASH_MULT = np.int64(-7046029254386353131)   # 0x9E3779B97F4A7C15 as a signed 64-bit value
+
+
+@njit(cache=True)
+def voxel_key(c, inv_res):
+    """OctoMap's coordToKey without the 2^15 offset: floor(c * (1/res)) in double."""
+    return np.int64(np.floor(np.float64(c) * inv_res))
+
+
+@njit(cache=True)
+def pack_block(ix, iy, iz):
+    bx = (ix >> BLOCK_SHIFT) + KEY_OFFSET
+    by = (iy >> BLOCK_SHIFT) + KEY_OFFSET
+    bz = (iz >> BLOCK_SHIFT) + KEY_OFFSET
+    return (bx << (2 * KEY_BITS)) | (by << KEY_BITS) | bz
+
+
+@njit(cache=True)
+def local_index(ix, iy, iz):
+    return (ix & BLOCK_MASK) | ((iy & BLOCK_MASK) << BLOCK_SHIFT) | ((iz & BLOCK_MASK) << (2 * BLOCK_SHIFT))
+
+
+@njit(cache=True)
+def unpack_voxel(block_key, local):
+    """Voxel index (ix, iy, iz) of a packed block key and a local index."""
+    field = (1 << KEY_BITS) - 1
+    bx = ((block_key >> (2 * KEY_BITS)) & field) - KEY_OFFSET
+    by = ((block_key >> KEY_BITS) & field) - KEY_OFFSET
+    bz = (block_key & field) - KEY_OFFSET
+    ix = (bx << BLOCK_SHIFT) | (local & BLOCK_MASK)
+    iy = (by << BLOCK_SHIFT) | ((local >> BLOCK_SHIFT) & BLOCK_MASK)
+    iz = (bz << BLOCK_SHIFT) | ((local >> (2 * BLOCK_SHIFT)) & BLOCK_MASK)
+    return ix, iy, iz
+
+
+@njit(cache=True)
+def _hash_slot(key, mask):
+    h = key * _HASH_MULT
+    h = h ^ (h >> 29)
+    return h & mask
+
+
+@njit(cache=True)
+def find_block(table_keys, table_vals, key):
+    """Block slot of a packed block key, or -1 when the block does not exist."""
+    mask = table_keys.shape[0] - 1
+    i = _hash_slot(key, mask)
+    while True:
+        k = table_keys[i]
+        if k == key:
+            return table_vals[i]
+        if k == EMPTY:
+            return -1
+        i = (i + 1) & mask
+
+
+@njit(cache=True)
+def insert_block(table_keys, table_vals, key, slot):
+    mask = table_keys.shape[0] - 1
+    i = _hash_slot(key, mask)
+    while table_keys[i] != EMPTY:
+        i = (i + 1) & mask
+    table_keys[i] = key
+    table_vals[i] = slot
+
+
+@njit(cache=True)
+def rehash(block_keys, n_blocks, table_keys, table_vals):
+    """Fill an empty (all EMPTY) table with the first n_blocks blocks."""
+    for s in range(n_blocks):
+        insert_block(table_keys, table_vals, block_keys[s], s)
+
+
+@njit(cache=True)
+def obtain_block(table_keys, table_vals, block_keys, counters, key):
+    """Slot of a block, created (unknown voxels) if missing; -1 when the pool or table is full.
+
+    counters[0] is the number of blocks in use; the caller grows the arrays and retries on -1.
+    """
+    slot = find_block(table_keys, table_vals, key)
+    if slot >= 0:
+        return slot
+    n = counters[0]
+    # keep the table at most half full so that probing stays short
+    if n >= block_keys.shape[0] or 2 * (n + 1) > table_keys.shape[0]:
+        return -1
+    insert_block(table_keys, table_vals, key, n)
+    block_keys[n] = key
+    counters[0] = n + 1
+    return n
+
+
+@njit(cache=True)
+def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
+    """OctoMap's computeRayKeys: the free voxels from origin to end, end voxel excluded.
+
+    Inputs are float32; out is (n_max, 3) int64. Returns how many keys were written (0 when
+    origin and end share a voxel, exactly as OctoMap). The float32/double mix follows OctoMap.
+    """
+    kox = voxel_key(ox, inv_res)
+    koy = voxel_key(oy, inv_res)
+    koz = voxel_key(oz, inv_res)
+    kex = voxel_key(ex, inv_res)
+    key_ = voxel_key(ey, inv_res)
+    kez = voxel_key(ez, inv_res)
+    if kox == kex and koy == key_ and koz == kez:
+        return 0
+    n_max = out.shape[0]
+    out[0, 0] = kox
+    out[0, 1] = koy
+    out[0, 2] = koz
+    n = 1
+    dx = ex - ox
+    dy = ey - oy
+    dz = ez - oz
+    length = np.float32(np.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
+    dx = dx / length
+    dy = dy / length
+    dz = dz / length
+    kx, ky, kz = kox, koy, koz
+    big = np.finfo(np.float64).max
+    sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
+    sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
+    sz = 1 if dz > 0 else (-1 if dz < 0 else 0)
+    tmx, tdx = big, big
+    tmy, tdy = big, big
+    tmz, tdz = big, big
+    if sx != 0:
+        border = (np.float64(kx) + 0.5) * res + np.float64(np.float32(sx * res * 0.5))
+        tmx = (border - np.float64(ox)) / np.float64(dx)
+        tdx = res / abs(np.float64(dx))
+    if sy != 0:
+        border = (np.float64(ky) + 0.5) * res + np.float64(np.float32(sy * res * 0.5))
+        tmy = (border - np.float64(oy)) / np.float64(dy)
+        tdy = res / abs(np.float64(dy))
+    if sz != 0:
+        border = (np.float64(kz) + 0.5) * res + np.float64(np.float32(sz * res * 0.5))
+        tmz = (border - np.float64(oz)) / np.float64(dz)
+        tdz = res / abs(np.float64(dz))
+    length64 = np.float64(length)
+    while n < n_max:
+        if tmx < tmy:
+            dim = 0 if tmx < tmz else 2
+        else:
+            dim = 1 if tmy < tmz else 2
+        if dim == 0:
+            kx += sx
+            tmx += tdx
+        elif dim == 1:
+            ky += sy
+            tmy += tdy
+        else:
+            kz += sz
+            tmz += tdz
+        if kx == kex and ky == key_ and kz == kez:
+            break
+        if min(tmx, min(tmy, tmz)) > length64:
+            break
+        out[n, 0] = kx
+        out[n, 1] = ky
+        out[n, 2] = kz
+        n += 1
+    return n
+
+
+@njit(cache=True)
+def _norm_f32(dx, dy, dz):
+    """OctoMap's Vector3::norm(): float32 sum of squares, square root in double."""
+    return np.sqrt(np.float64(dx * dx + dy * dy + dz * dz))
+
+
+@njit(cache=True)
+def _in_bounds(x, y, z, inv_res):
+    lim = VOXEL_INDEX_LIMIT
+    return (abs(voxel_key(x, inv_res)) < lim and abs(voxel_key(y, inv_res)) < lim
+            and abs(voxel_key(z, inv_res)) < lim)
+
+
+@njit(cache=True)
+def truncated_end(ox, oy, oz, dx, dy, dz, max_range_f32):
+    """origin + normalized(d) * max_range, in OctoMap's float32 arithmetic."""
+    nrm = np.float32(_norm_f32(dx, dy, dz))
+    ux = dx / nrm
+    uy = dy / nrm
+    uz = dz / nrm
+    return ox + ux * max_range_f32, oy + uy * max_range_f32, oz + uz * max_range_f32
+
+
+@njit(cache=True)
+def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kinds, ends):
+    """Decide per return what it does to the map (KIND_*) and where its walk ends.
+
+    origins, points: (N, 3) float32; rows from free_from on hold directions of no-return rays
+    (free out to max_range). kinds (N,) int8 and ends (N, 3) float32 are outputs.
+    Returns the largest |key difference| sum over walked rays (a bound on walk length).
+    """
+    mr32 = np.float32(max_range)
+    longest = 0
+    for i in range(points.shape[0]):
+        ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        if not (np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)
+                and np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            kinds[i] = KIND_NONFINITE
+            continue
+        if i >= free_from:
+            dx, dy, dz = px, py, pz
+            rng = np.inf if (dx != 0 or dy != 0 or dz != 0) else 0.0
+        else:
+            dx = px - ox
+            dy = py - oy
+            dz = pz - oz
+            rng = _norm_f32(dx, dy, dz)
+        if rng <= min_range:
+            kinds[i] = KIND_TOO_SHORT
+            continue
+        if rng <= max_range:
+            kind = KIND_HIT
+            ex, ey, ez = px, py, pz
+        else:
+            kind = KIND_FREE
+            ex, ey, ez = truncated_end(ox, oy, oz, dx, dy, dz, mr32)
+        if not (_in_bounds(ox, oy, oz, inv_res) and _in_bounds(ex, ey, ez, inv_res)):
+            kinds[i] = KIND_OUT_OF_BOUNDS
+            continue
+        kinds[i] = kind
+        ends[i, 0] = ex
+        ends[i, 1] = ey
+        ends[i, 2] = ez
+        span = (abs(voxel_key(ex, inv_res) - voxel_key(ox, inv_res))
+                + abs(voxel_key(ey, inv_res) - voxel_key(oy, inv_res))
+                + abs(voxel_key(ez, inv_res) - voxel_key(oz, inv_res)))
+        if span > longest:
+            longest = span
+    return longest
+
+
+@njit(cache=True)
+def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, stamp, scan_id,
+              counters, touched, start):
+    """Stamp the end voxel of every KIND_HIT ray and append it to `touched` (slot*512+local).
+
+    Resumable: returns (status, ray index to resume at). counters[1] = entries in touched.
+    """
+    nt = counters[1]
+    for i in range(start, kinds.shape[0]):
+        if kinds[i] != KIND_HIT:
+            continue
+        ix = voxel_key(ends[i, 0], inv_res)
+        iy = voxel_key(ends[i, 1], inv_res)
+        iz = voxel_key(ends[i, 2], inv_res)
+        slot = obtain_block(table_keys, table_vals, block_keys, counters, pack_block(ix, iy, iz))
+        if slot < 0:
+            counters[1] = nt
+            return NEED_BLOCKS, i
+        loc = local_index(ix, iy, iz)
+        if stamp[slot, loc] != scan_id:
+            if nt >= touched.shape[0]:
+                counters[1] = nt
+                return NEED_TOUCHED, i
+            stamp[slot, loc] = scan_id
+            touched[nt] = slot * BLOCK_VOXELS + loc
+            nt += 1
+    counters[1] = nt
+    return DONE, kinds.shape[0]
+
+
+@njit(cache=True)
+def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_vals, block_keys,
+              stamp, scan_id, counters, touched, start):
+    """Walk every HIT / FREE ray and append its not yet stamped free voxels to `touched`.
+
+    Voxels already stamped this scan (occupied end voxels, or free from another ray) are
+    skipped, so each voxel is updated once and occupied wins. Resumable like mark_hits.
+    """
+    buf = np.empty((longest + 8, 3), dtype=np.int64)
+    nt = counters[1]
+    last_key = np.int64(-1)
+    last_slot = -1
+    for i in range(start, kinds.shape[0]):
+        if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
+            continue
+        n = ray_keys(origins[i, 0], origins[i, 1], origins[i, 2],
+                     ends[i, 0], ends[i, 1], ends[i, 2], res, inv_res, buf)
+        for j in range(n):
+            ix, iy, iz = buf[j, 0], buf[j, 1], buf[j, 2]
+            bkey = pack_block(ix, iy, iz)
+            if bkey != last_key:
+                slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
+                if slot < 0:
+                    counters[1] = nt
+                    return NEED_BLOCKS, i
+                last_key = bkey
+                last_slot = slot
+            loc = local_index(ix, iy, iz)
+            if stamp[last_slot, loc] != scan_id:
+                if nt >= touched.shape[0]:
+                    counters[1] = nt
+                    return NEED_TOUCHED, i
+                stamp[last_slot, loc] = scan_id
+                touched[nt] = last_slot * BLOCK_VOXELS + loc
+                nt += 1
+    counters[1] = nt
+    return DONE, kinds.shape[0]
+
+
+@njit(cache=True)
+def entropy_bits(p):
+    """Binary entropy in bits; 0 at p = 0 or 1."""
+    if p <= 0.0 or p >= 1.0:
+        return 0.0
+    return -(p * np.log2(p) + (1.0 - p) * np.log2(1.0 - p))
+
+
+@njit(cache=True)
+def probability_of(log_odds):
+    """OctoMap's probability(): 1 - 1 / (1 + exp(L)) in double."""
+    return 1.0 - 1.0 / (1.0 + np.exp(np.float64(log_odds)))
+
+
+@njit(cache=True)
+def updated(log_odds, delta, lo, hi):
+    """One clamped log-odds update in float32, as OctoMap's updateNodeLogOdds."""
+    v = log_odds + delta
+    if v < lo:
+        return lo
+    if v > hi:
+        return hi
+    return v
+
+
+@njit(cache=True)
+def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi, totals):
+    """Apply hit to touched[:n_occupied] and miss to the rest; keep running map totals.
+
+    totals (float64): [known, occupied, entropy_bits of known voxels]. log_odds / known are
+    (blocks, 512); hit, miss, lo, hi float32.
+    """
+    for t in range(n_touched):
+        f = touched[t]
+        slot = f // BLOCK_VOXELS
+        loc = f - slot * BLOCK_VOXELS
+        before = log_odds[slot, loc]
+        if known[slot, loc]:
+            totals[2] -= entropy_bits(probability_of(before))
+            if before > 0:
+                totals[1] -= 1.0
+        else:
+            totals[0] += 1.0
+            known[slot, loc] = 1
+        after = updated(before, hit if t < n_occupied else miss, lo, hi)
+        log_odds[slot, loc] = after
+        totals[2] += entropy_bits(probability_of(after))
+        if after > 0:
+            totals[1] += 1.0
+
+
+@njit(cache=True)
+def recount(log_odds, known, n_blocks, totals):
+    """Recompute [known, occupied, entropy_bits] over all blocks (a check on the totals)."""
+    totals[:] = 0.0
+    for s in range(n_blocks):
+        for v in range(BLOCK_VOXELS):
+            if known[s, v]:
+                L = log_odds[s, v]
+                totals[0] += 1.0
+                if L > 0:
+                    totals[1] += 1.0
+                totals[2] += entropy_bits(probability_of(L))
+
+
+@njit(cache=True)
+def lookup_log_odds(points, inv_res, table_keys, table_vals, log_odds, known, out_l, out_known):
+    """Log-odds and known flag of the voxels holding `points` (float32 (M, 3))."""
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        out_l[i] = 0.0
+        out_known[i] = False
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        if not _in_bounds(x, y, z, inv_res):
+            continue
+        ix = voxel_key(x, inv_res)
+        iy = voxel_key(y, inv_res)
+        iz = voxel_key(z, inv_res)
+        slot = find_block(table_keys, table_vals, pack_block(ix, iy, iz))
+        if slot < 0:
+            continue
+        loc = local_index(ix, iy, iz)
+        if known[slot, loc]:
+            out_l[i] = log_odds[slot, loc]
+            out_known[i] = True
+
+
+@njit(cache=True)
+def _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc):
+    """(known, log_odds) of a voxel given its packed block key and local index."""
+    slot = find_block(table_keys, table_vals, bkey)
+    if slot < 0 or not known[slot, loc]:
+        return False, np.float32(0.0)
+    return True, log_odds[slot, loc]
+
+
+@njit(cache=True)
+def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds, known,
+              hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets):
+    """Expected gain (DESIGN 5) of rays from origins along dirs out to max_range.
+
+    V_j = the free walk plus the end voxel (both ends included). With `record`, the voxels and
+    their entropies before the scan are stored (rec_*, CSR by offsets) for realized gain.
+    Rays with a non-finite or zero input, or leaving the key range, get gain 0 and |V| = 0.
+    """
+    mr32 = np.float32(max_range)
+    span = np.int64(np.ceil(max_range * inv_res)) + 2
+    buf = np.empty((3 * span + 8, 3), dtype=np.int64)
+    pos = 0
+    for j in range(dirs.shape[0]):
+        offsets[j] = pos
+        gains[j] = 0.0
+        counts[j] = 0
+        ox, oy, oz = origins[j, 0], origins[j, 1], origins[j, 2]
+        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+        if not (np.isfinite(ox) and np.isfinite(oy) and np.isfinite(oz)
+                and np.isfinite(dx) and np.isfinite(dy) and np.isfinite(dz)):
+            continue
+        if dx == 0 and dy == 0 and dz == 0:
+            continue
+        ex, ey, ez = truncated_end(ox, oy, oz, dx, dy, dz, mr32)
+        if not (_in_bounds(ox, oy, oz, inv_res) and _in_bounds(ex, ey, ez, inv_res)):
+            continue
+        n = ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, buf)
+        buf[n, 0] = voxel_key(ex, inv_res)
+        buf[n, 1] = voxel_key(ey, inv_res)
+        buf[n, 2] = voxel_key(ez, inv_res)
+        n += 1
+        prod_free = 1.0      # probability that the beam got through all voxels so far
+        miss_gain = 0.0      # entropy removed by misses on all voxels so far
+        r = 0.0
+        for k in range(n):
+            ix, iy, iz = buf[k, 0], buf[k, 1], buf[k, 2]
+            bkey = pack_block(ix, iy, iz)
+            loc = local_index(ix, iy, iz)
+            is_known, L = _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc)
+            o = probability_of(L) if is_known else 0.5
+            h = entropy_bits(o) if is_known else 1.0
+            h_hit = entropy_bits(probability_of(updated(L, hit, lo, hi)))
+            h_miss = entropy_bits(probability_of(updated(L, miss, lo, hi)))
+            r += prod_free * o * (miss_gain + h - h_hit)
+            miss_gain += h - h_miss
+            prod_free *= 1.0 - o
+            if record:
+                rec_block[pos] = bkey
+                rec_local[pos] = loc
+                rec_h[pos] = h
+            pos += 1
+        r += prod_free * miss_gain
+        gains[j] = r
+        counts[j] = n
+        if not record:
+            pos = 0
+    offsets[dirs.shape[0]] = pos
+    return pos
+
+
+@njit(cache=True)
+def realized_from_record(offsets, rec_block, rec_local, rec_h, table_keys, table_vals,
+                         log_odds, known, out):
+    """r*_j = sum over the recorded V_j of H(before) - H(now)."""
+    for j in range(offsets.shape[0] - 1):
+        s = 0.0
+        for t in range(offsets[j], offsets[j + 1]):
+            is_known, L = _voxel_state(table_keys, table_vals, log_odds, known,
+                                       rec_block[t], rec_local[t])
+            h_now = entropy_bits(probability_of(L)) if is_known else 1.0
+            s += rec_h[t] - h_now
+        out[j] = s
+
+
+@njit(cache=True)
+def collect_voxels(block_keys, n_blocks, log_odds, known, min_log_odds, res, centers, probs):
+    """Centres and probabilities of known voxels with log-odds > min_log_odds; returns count."""
+    n = 0
+    for s in range(n_blocks):
+        for v in range(BLOCK_VOXELS):
+            if known[s, v] and log_odds[s, v] > min_log_odds:
+                ix, iy, iz = unpack_voxel(block_keys[s], v)
+                if n < centers.shape[0]:
+                    centers[n, 0] = (ix + 0.5) * res
+                    centers[n, 1] = (iy + 0.5) * res
+                    centers[n, 2] = (iz + 0.5) * res
+                    probs[n] = probability_of(log_odds[s, v])
+                n += 1
+    return n
+
+
+@njit(cache=True)
+def count_above(log_odds, known, n_blocks, min_log_odds):
+    n = 0
+    for s in range(n_blocks):
+        for v in range(BLOCK_VOXELS):
+            if known[s, v] and log_odds[s, v] > min_log_odds:
+                n += 1
+    return n
