@@ -1,0 +1,325 @@
+"""M3ED `<seq>_data.h5` + `<seq>_pose_gt.h5`: a streaming reader that yields Scans, and a writer.
+
+The reader holds one sweep at a time (memory O(one sweep)); the writer makes files in M3ED layout.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import InputError
+from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
+from .poses import PoseTable
+from .scan import Scan
+
+__all__ = ["M3EDDataset", "M3EDWriter", "write_pose_file", "pose_path_for", "read_pose_table"]
+
+DATA_SUFFIX = "_data.h5"
+POSE_SUFFIX = "_pose_gt.h5"
+# Packet column times further than this from [ts_start, ts_end] are on another clock.
+CLOCK_TOLERANCE_US = 1_000_000.0
+
+
+def pose_path_for(data_path: str | Path) -> Path:
+    """`<seq>_pose_gt.h5` beside `<seq>_data.h5` (or beside `<name>.h5` for other names)."""
+    p = Path(data_path)
+    stem = p.name[: -len(DATA_SUFFIX)] if p.name.endswith(DATA_SUFFIX) else p.stem
+    return p.with_name(stem + POSE_SUFFIX)
+
+
+def _open_h5(path: Path, what: str) -> h5py.File:
+    if not path.exists():
+        raise InputError(f"{path}: no such file ({what})")
+    if not path.is_file():
+        raise InputError(f"{path}: not a file ({what})")
+    if not h5py.is_hdf5(path):
+        raise InputError(f"{path}: not an HDF5 file (expected {what})")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot open as HDF5 ({exc})") from None
+
+
+def _dataset(f: h5py.File, name: str, path: Path) -> h5py.Dataset:
+    obj = f.get(name)
+    if not isinstance(obj, h5py.Dataset):
+        raise InputError(f"{path}: no dataset {name} (expected M3ED layout, see DESIGN.md section 2)")
+    return obj
+
+
+def _metadata_text(ds: h5py.Dataset, path: Path) -> str:
+    """The metadata JSON from a string dataset: bytes or str, scalar or one element, or raw uint8."""
+    value = ds[()]
+    if isinstance(value, np.ndarray):
+        if value.dtype == np.uint8 and value.ndim == 1:
+            value = value.tobytes()
+        elif value.size == 1:
+            value = value.reshape(-1)[0]
+        else:
+            raise InputError(f"{path}:/ouster/metadata: expected one JSON string, got an array of shape {value.shape}")
+    if isinstance(value, (bytes, np.bytes_)):
+        try:
+            return bytes(value).decode("utf-8")
+        except UnicodeDecodeError:
+            raise InputError(f"{path}:/ouster/metadata: not UTF-8 text") from None
+    if isinstance(value, str):
+        return value
+    raise InputError(f"{path}:/ouster/metadata: expected a JSON string, got {type(value).__name__}")
+
+
+def read_pose_table(pose_path: str | Path) -> PoseTable:
+    """M3ED ground truth (`Ln_T_L0`, `ts` in microseconds) as a PoseTable of T_world_sensor."""
+    path = Path(pose_path)
+    with _open_h5(path, "an M3ED <seq>_pose_gt.h5 pose file") as f:
+        Ln_T_L0 = _dataset(f, "Ln_T_L0", path)[()]
+        ts_us = _dataset(f, "ts", path)[()]
+    if not np.issubdtype(np.asarray(Ln_T_L0).dtype, np.number) or not np.issubdtype(np.asarray(ts_us).dtype, np.number):
+        raise InputError(f"{path}: Ln_T_L0 and ts must be numeric datasets")
+    return PoseTable.from_inverse(ts_us, Ln_T_L0, source=str(path))
+
+
+class M3EDDataset:
+    """Streams an M3ED sequence one LiDAR sweep at a time and yields Scans with world poses.
+
+    Per sweep: the packets of `/ouster/data[i]` are decoded; each column's time is its packet
+    timestamp (ns / 1000, on the ts_start clock in M3ED). When a sweep's packet timestamps are
+    zero or more than a second outside [ts_start, ts_end] (another clock), its column times fall
+    back to a linear ramp from ts_start to ts_end by measurement id. Columns that did not arrive
+    take the time of their valid neighbours. With `deskew` each column gets the pose
+    interpolated at its time (lerp + SLERP); without it every column gets the pose at ts_end.
+    Scans whose time range leaves the pose table are skipped and counted in `skipped`
+    ("outside_pose_table"), as are sweeps without a valid column ("no_valid_columns").
+    `start`/`stop`/`step` select sweeps as a Python slice does; `len()` is the selection's size.
+    """
+
+    def __init__(self, data_path, pose_path=None, deskew: bool = True, start: int = 0, stop: int | None = None, step: int = 1):
+        self.data_path = Path(data_path)
+        self.pose_path = Path(pose_path) if pose_path is not None else pose_path_for(self.data_path)
+        self.deskew = bool(deskew)
+        name = self.data_path.name
+        self.name = name[: -len(DATA_SUFFIX)] if name.endswith(DATA_SUFFIX) else self.data_path.stem
+        self.skipped: dict[str, int] = {}
+        path = self.data_path
+        with _open_h5(path, "an M3ED <seq>_data.h5 file") as f:
+            data = _dataset(f, "ouster/data", path)
+            meta = _dataset(f, "ouster/metadata", path)
+            ts_start = np.asarray(_dataset(f, "ouster/ts_start", path)[()])
+            ts_end = np.asarray(_dataset(f, "ouster/ts_end", path)[()])
+            if data.ndim != 3 or data.dtype != np.uint8:
+                raise InputError(f"{path}:/ouster/data: expected uint8 (sweeps, packets, bytes), got {data.dtype} {data.shape}")
+            self.n_sweeps, self.packets_per_sweep, self.packet_stride = (int(n) for n in data.shape)
+            self.info: SensorInfo = parse_metadata(_metadata_text(meta, path), source=f"{path}:/ouster/metadata")
+        size = self.info.packet_size
+        if self.packet_stride not in (size, size + 1):
+            raise InputError(
+                f"{path}:/ouster/data: packets of {self.packet_stride} bytes, expected {size} (or {size + 1} with "
+                f"M3ED's trailing byte) for {self.info.profile} with {self.info.h} beams"
+            )
+        if self.packets_per_sweep < 1:
+            raise InputError(f"{path}:/ouster/data: no packets per sweep")
+        for what, ts in (("ts_start", ts_start), ("ts_end", ts_end)):
+            if ts.ndim != 1 or len(ts) != self.n_sweeps:
+                raise InputError(f"{path}:/ouster/{what}: expected {self.n_sweeps} timestamps (one per sweep), got shape {ts.shape}")
+            if not np.issubdtype(ts.dtype, np.number) or not np.all(np.isfinite(ts)):
+                raise InputError(f"{path}:/ouster/{what}: expected finite numeric timestamps in microseconds")
+        self.ts_start_us = ts_start.astype(np.int64)
+        self.ts_end_us = ts_end.astype(np.int64)
+        if step is None or int(step) < 1 or int(start or 0) < 0 or (stop is not None and int(stop) < 0):
+            raise InputError(f"{path}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
+        self.indices = range(self.n_sweeps)[slice(int(start or 0), None if stop is None else int(stop), int(step))]
+        if not self.pose_path.exists():
+            raise InputError(
+                f"{path}: pose file not found (tried {self.pose_path}); pass --poses to name the <seq>_pose_gt.h5 file"
+            )
+        self.poses = read_pose_table(self.pose_path)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def input_files(self) -> list[Path]:
+        return [self.data_path, self.pose_path]
+
+    def _outside_pose_table(self) -> np.ndarray:
+        """(selected,) bool from ts_start/ts_end alone, without decoding any sweep."""
+        idx = np.asarray(self.indices, dtype=np.int64)
+        t0 = self.ts_start_us[idx] if self.deskew else self.ts_end_us[idx]
+        t1 = self.ts_end_us[idx]
+        return (t0 < self.poses.t_first_us) | (t1 > self.poses.t_last_us)
+
+    def describe(self) -> dict:
+        """What `apgame-eval info` prints: sensor, sweeps, duration, pose coverage, skips."""
+        info = self.info
+        outside = self._outside_pose_table()
+        duration_s = float(self.ts_end_us[-1] - self.ts_start_us[0]) * 1e-6 if self.n_sweeps else 0.0
+        pose_span_s = (self.poses.t_last_us - self.poses.t_first_us) * 1e-6
+        in_table = (self.ts_end_us >= self.poses.t_first_us) & (self.ts_start_us <= self.poses.t_last_us)
+        return {
+            "file": str(self.data_path),
+            "format": "M3ED HDF5",
+            "sensor": f"{info.prod_line or 'Ouster'} (serial {info.serial}, firmware {info.firmware or 'unknown'})",
+            "mode": info.mode,
+            "profile": info.profile,
+            "beams": info.h,
+            "columns": info.w,
+            "packets": f"{self.packets_per_sweep} per sweep, {self.packet_stride} bytes each (packet size {info.packet_size})",
+            "sweeps": self.n_sweeps,
+            "selected_scans": len(self),
+            "time_us": f"{int(self.ts_start_us[0])} .. {int(self.ts_end_us[-1])}" if self.n_sweeps else "none",
+            "duration_s": round(duration_s, 3),
+            "pose_file": str(self.pose_path),
+            "poses": len(self.poses),
+            "pose_rate_hz": round((len(self.poses) - 1) / pose_span_s, 3) if pose_span_s > 0 else 0.0,
+            "pose_time_us": f"{self.poses.t_first_us:.0f} .. {self.poses.t_last_us:.0f}",
+            "pose_coverage": f"{int(in_table.sum())} of {self.n_sweeps} sweeps overlap the pose table",
+            "deskew": self.deskew,
+            "scans_outside_pose_table": int(outside.sum()),
+            "scans_to_evaluate": int(len(self) - outside.sum()),
+        }
+
+    def _column_times_us(self, sweep, ts_start_us: float, ts_end_us: float) -> np.ndarray:
+        w = self.info.w
+        ramp = ts_start_us + (ts_end_us - ts_start_us) * np.arange(w) / max(w - 1, 1)
+        ok = sweep.column_valid
+        if not ok.any():
+            return ramp
+        t = sweep.timestamps_ns.astype(np.float64) * 1e-3
+        tv = t[ok]
+        on_clock = (
+            tv.min() > 0
+            and tv.min() >= ts_start_us - CLOCK_TOLERANCE_US
+            and tv.max() <= ts_end_us + CLOCK_TOLERANCE_US
+        )
+        if not on_clock:
+            return ramp
+        if ok.all():
+            return t
+        cols = np.arange(w)
+        return np.interp(cols, cols[ok], tv)
+
+    def __iter__(self):
+        self.skipped = {}
+        info = self.info
+        direction, offset = xyz_lut(info)
+        with h5py.File(self.data_path, "r") as f:
+            data = f["ouster/data"]
+            for i in self.indices:
+                source = f"{self.data_path}:/ouster/data[{i}]"
+                sweep = decode_sweep(data[i], info, source=source)  # one (P, B) chunk per sweep
+                if not sweep.column_valid.any():
+                    self._skip("no_valid_columns")
+                    continue
+                ts_start_us, ts_end_us = int(self.ts_start_us[i]), int(self.ts_end_us[i])
+                column_ts_us = self._column_times_us(sweep, float(ts_start_us), float(ts_end_us))
+                if self.deskew:
+                    t0, t1 = float(column_ts_us.min()), float(column_ts_us.max())
+                else:
+                    t0 = t1 = float(ts_end_us)
+                if not self.poses.covers(t0, t1):
+                    self._skip("outside_pose_table")
+                    continue
+                if self.deskew:
+                    column_poses = self.poses.interpolate(column_ts_us)
+                else:
+                    column_poses = np.repeat(self.poses.interpolate([t1]), info.w, axis=0)
+                valid = sweep.valid
+                yield Scan(
+                    index=int(i),
+                    ts_start_us=ts_start_us,
+                    ts_end_us=ts_end_us,
+                    xyz=sweep.xyz,
+                    range_m=np.where(valid, sweep.range_mm * 0.001, 0.0),
+                    valid=valid,
+                    column_ts_us=column_ts_us,
+                    column_poses=column_poses,
+                    lut_direction=direction,
+                    lut_offset=offset,
+                    extra={"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity},
+                )
+
+    def _skip(self, reason: str) -> None:
+        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+
+
+class M3EDWriter:
+    """Writes `<out_prefix>_data.h5` in M3ED layout, one sweep at a time.
+
+    `/ouster/data` (S, P, packet_size + 1) uint8 with M3ED's trailing zero byte, chunks
+    (1, P, B), lzf; `/ouster/ts_start`, `/ouster/ts_end` int64 microseconds; `/ouster/metadata`
+    the JSON text. The file is written under a `.partial` name and renamed on a clean close,
+    so an interrupted write never leaves a file that looks complete. Use as a context manager.
+    """
+
+    def __init__(self, out_prefix, metadata_text: str, packet_size: int, packets_per_sweep: int, attrs: dict | None = None):
+        self.data_path = Path(f"{out_prefix}{DATA_SUFFIX}")
+        self._tmp_path = self.data_path.with_name(self.data_path.name + ".partial")
+        self.metadata_text = metadata_text
+        self.packet_size = int(packet_size)
+        self.packets_per_sweep = int(packets_per_sweep)
+        self.attrs = dict(attrs or {})
+        self.n_sweeps = 0
+        self._file: h5py.File | None = None
+
+    def __enter__(self) -> "M3EDWriter":
+        self.data_path.parent.mkdir(parents=True, exist_ok=True)
+        f = h5py.File(self._tmp_path, "w")
+        self._file = f
+        for key, value in self.attrs.items():
+            f.attrs[key] = value
+        g = f.create_group("ouster")
+        g.create_dataset("metadata", data=self.metadata_text)
+        P, B = self.packets_per_sweep, self.packet_size + 1
+        self._data = g.create_dataset("data", shape=(0, P, B), maxshape=(None, P, B), dtype=np.uint8, chunks=(1, P, B), compression="lzf")
+        self._ts_start = g.create_dataset("ts_start", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(4096,))
+        self._ts_end = g.create_dataset("ts_end", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(4096,))
+        return self
+
+    def write_sweep(self, packets: np.ndarray, ts_start_us: int, ts_end_us: int) -> None:
+        """Append one sweep's packets (P, packet_size) uint8 and its start / end time in us."""
+        if self._file is None:
+            raise RuntimeError("M3EDWriter.write_sweep outside its `with` block")
+        packets = np.asarray(packets)
+        if packets.dtype != np.uint8 or packets.shape != (self.packets_per_sweep, self.packet_size):
+            raise ValueError(
+                f"write_sweep: expected uint8 packets of shape ({self.packets_per_sweep}, {self.packet_size}), "
+                f"got {packets.dtype} {packets.shape}"
+            )
+        n = self.n_sweeps
+        row = np.zeros((self.packets_per_sweep, self.packet_size + 1), np.uint8)
+        row[:, : self.packet_size] = packets
+        self._data.resize(n + 1, axis=0)
+        self._data[n] = row
+        for ds, value in ((self._ts_start, ts_start_us), (self._ts_end, ts_end_us)):
+            ds.resize(n + 1, axis=0)
+            ds[n] = int(value)
+        self.n_sweeps = n + 1
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        f, self._file = self._file, None
+        if f is not None:
+            f.close()
+        if exc_type is None:
+            os.replace(self._tmp_path, self.data_path)
+        else:
+            self._tmp_path.unlink(missing_ok=True)
+
+
+def write_pose_file(path, ts_us, Ln_T_L0) -> Path:
+    """Write an M3ED `<seq>_pose_gt.h5`: `Ln_T_L0` float64 (M, 4, 4) and `ts` float64 (M,) us.
+
+    Written under a `.partial` name and renamed when complete.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".partial")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("Ln_T_L0", data=np.asarray(Ln_T_L0, dtype=np.float64))
+            f.create_dataset("ts", data=np.asarray(ts_us, dtype=np.float64).reshape(-1))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
