@@ -377,6 +377,8 @@ def make_metadata(
             "beam_to_lidar_transform": flat["beam_to_lidar_transform"],
             "lidar_origin_to_beam_origin_mm": flat["lidar_origin_to_beam_origin_mm"],
         },
+        # ouster-sdk rejects nested metadata without calibration_status (it may be empty).
+        "calibration_status": {},
         "config_params": {"lidar_mode": mode, "udp_profile_lidar": profile, "udp_port_lidar": 7502, "udp_port_imu": 7503},
         "imu_intrinsics": {"imu_to_sensor_transform": [1, 0, 0, 6.253, 0, 1, 0, -11.775, 0, 0, 1, 7.645, 0, 0, 0, 1]},
         "lidar_data_format": fmt,
@@ -480,16 +482,16 @@ def _decode_packets(
     for p in range(n_packets):
         base = p * stride
         frame_ids[p] = -1
+        # LEGACY packets carry the frame id in every column block, but ouster-sdk writes and
+        # reads only the first one's.
+        packet_frame_id = int(_read_le(buf, base + 10 if legacy else base + 2, 2))
         for c in range(columns_per_packet):
             col = base + header_bytes + c * col_size
             col_status = _read_le(buf, col + status_offset, status_bytes)
             mid = int(_read_le(buf, col + 8, 2))
             if (col_status & np.uint64(1)) == 0 or mid >= w:
                 continue
-            if legacy:
-                frame_ids[p] = int(_read_le(buf, col + 10, 2))
-            else:
-                frame_ids[p] = int(_read_le(buf, base + 2, 2))
+            frame_ids[p] = packet_frame_id
             timestamps_ns[mid] = _read_le(buf, col, 8)
             measurement_ids[mid] = mid
             status[mid] = col_status

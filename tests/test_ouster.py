@@ -1,0 +1,399 @@
+"""Ouster metadata, packet decoding/encoding, XYZ and destaggering against ouster-sdk as the truth.
+
+Packets come from ouster-sdk's own encoder (frame_to_packets) and are read back by its FrameBatcher.
+"""
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from m3ed_eval.datasets import ouster as ous
+from m3ed_eval.errors import InputError
+
+core = pytest.importorskip("ouster.sdk.core")
+
+RNG19 = "RNG19_RFL8_SIG16_NIR16"
+FIELDS = (("RANGE", "range_mm"), ("REFLECTIVITY", "reflectivity"), ("SIGNAL", "signal"), ("NEAR_IR", "nearir"))
+# (mode, beams, profile, metadata shape): the M3ED case, the required profiles, odd sizes.
+DECODE_CASES = [
+    ("2048x10", 64, "LEGACY", "flat"),
+    ("1024x10", 64, "LEGACY", "nested"),
+    ("1024x10", 64, RNG19, "flat"),
+    ("2048x10", 64, RNG19, "nested"),
+    ("512x10", 32, "LEGACY", "flat"),
+    ("1024x20", 128, RNG19, "flat"),
+    ("4096x5", 16, "LEGACY", "nested"),
+]
+
+
+def with_trailing_byte(packets, rng):
+    """M3ED's layout: every packet followed by one stray byte of the ROS buffer."""
+    tail = rng.integers(0, 256, (packets.shape[0], 1), dtype=np.uint8)
+    return np.concatenate([packets, tail], axis=1)
+
+
+def random_fields(h, w, profile, rng, zero_fraction=0.2):
+    """Random (h, w) range/reflectivity/signal/near-ir within the profile's widths, with no-returns."""
+    range_max = ous.RNG19_RANGE_MASK if profile == RNG19 else ous.LEGACY_RANGE_MASK
+    range_mm = rng.integers(1, range_max + 1, (h, w)).astype(np.uint32)
+    range_mm[rng.random((h, w)) < zero_fraction] = 0
+    return {
+        "range_mm": range_mm,
+        # ouster-sdk keeps reflectivity as uint8 in its frames for both profiles
+        "reflectivity": rng.integers(0, 256, (h, w)).astype(np.uint16),
+        "signal": rng.integers(0, 1 << 16, (h, w)).astype(np.uint16),
+        "nearir": rng.integers(0, 1 << 16, (h, w)).astype(np.uint16),
+    }
+
+
+def column_times(w, rng):
+    start = np.uint64(1_650_000_000_000_000_000) + np.uint64(rng.integers(0, 10**9))
+    return start + np.cumsum(rng.integers(40_000, 60_000, w)).astype(np.uint64)
+
+
+def sdk_packets(si, fields, ts, status, frame_id, init_id, serial):
+    """Encode one frame with ouster-sdk's frame_to_packets; (P, packet_size) uint8."""
+    frame = core.LidarFrame(si)
+    for sdk_name, our_name in FIELDS:
+        frame.field(sdk_name)[:] = fields[our_name]
+    frame.timestamp[:] = ts
+    frame.measurement_id[:] = np.arange(si.w)
+    frame.status[:] = status
+    frame.frame_id = frame_id
+    packets = core.frame_to_packets(frame, core.PacketFormat(si), init_id, serial)
+    return np.stack([np.asarray(p.buf) for p in packets if isinstance(p, core.LidarPacket)])
+
+
+def sdk_decode(si, packets):
+    """ouster-sdk's own reading of packets (P, >= packet_size) into a LidarFrame."""
+    pf = core.PacketFormat(si)
+    batcher = core.FrameBatcher(si)
+    frame = core.LidarFrame(si)
+    for row in packets:
+        packet = core.LidarPacket(pf)
+        np.asarray(packet.buf)[:] = row[: pf.lidar_packet_size]
+        batcher.batch(packet, frame)
+    return frame
+
+
+@pytest.fixture(autouse=True)
+def _quiet_sdk_deprecations():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        yield
+
+
+# ---------------------------------------------------------------------------------------------
+# Metadata
+
+
+@pytest.mark.parametrize("mode", ["512x10", "1024x10", "2048x10", "4096x5"])
+@pytest.mark.parametrize("beams", [32, 64, 128])
+@pytest.mark.parametrize("profile", ["LEGACY", RNG19])
+def test_metadata_shapes_agree_with_each_other_and_ouster_sdk(mode, beams, profile):
+    flat_text = ous.make_metadata(mode, beams, profile, "flat")
+    nested_text = ous.make_metadata(mode, beams, profile, "nested")
+    info = ous.parse_metadata(flat_text)
+    assert info == ous.parse_metadata(nested_text)
+    assert ous.parse_metadata(info.to_json_flat()) == info
+    for text in (flat_text, nested_text, info.to_json_flat()):
+        si = core.SensorInfo(text)
+        assert (si.w, si.h) == (info.w, info.h)
+        assert core.PacketFormat(si).lidar_packet_size == info.packet_size
+        assert si.format.columns_per_packet == info.columns_per_packet
+        assert str(si.format.udp_profile_lidar).split(".")[-1] == info.profile
+        assert si.format.fps == info.frequency_hz
+        assert list(si.format.pixel_shift_by_row) == info.pixel_shift_by_row.tolist()
+        assert tuple(si.format.column_window) == info.column_window
+        np.testing.assert_array_equal(si.beam_altitude_angles, info.beam_altitude_angles)
+        np.testing.assert_array_equal(si.beam_azimuth_angles, info.beam_azimuth_angles)
+        np.testing.assert_array_equal(si.lidar_to_sensor_transform, info.lidar_to_sensor_transform)
+        np.testing.assert_array_equal(si.beam_to_lidar_transform, info.beam_to_lidar_transform)
+        assert si.lidar_origin_to_beam_origin_mm == info.lidar_origin_to_beam_origin_mm
+        assert (si.sn, si.init_id, si.prod_line, si.fw_rev) == (info.serial, info.init_id, info.prod_line, info.firmware)
+    assert info.packets_per_frame * info.columns_per_packet == info.w
+    assert info.mode == mode and info.profile == profile
+
+
+def test_make_metadata_is_a_plausible_os1():
+    info = ous.parse_metadata(ous.make_metadata("2048x10", 64))
+    alt, az = info.beam_altitude_angles, info.beam_azimuth_angles
+    assert 16.3 < alt[0] < 16.9 and -16.9 < alt[-1] < -16.3 and np.all(np.diff(alt) < 0)
+    assert not np.allclose(np.diff(alt), np.diff(alt)[0], atol=1e-4, rtol=0)
+    assert np.all(np.abs(az) < 3.3) and np.all(az[0::4] > 3) and np.all(az[3::4] < -3)
+    # the destaggered image lines beams up: shift_i - az_i * W / 360 is one constant per sensor
+    drift = info.pixel_shift_by_row - az * info.w / 360.0
+    assert np.ptp(drift) < 1.0
+    assert info.lidar_origin_to_beam_origin_mm == 12.163
+    np.testing.assert_array_equal(info.lidar_to_sensor_transform, ous.OS1_LIDAR_TO_SENSOR)
+    assert ous.parse_metadata(ous.make_metadata(beams=32)).prod_line == "OS-1-32"
+
+
+@pytest.mark.parametrize("mode", ["512x10", "1024x10", "2048x10", "4096x5"])
+def test_reduced_metadata_takes_the_same_defaults_as_ouster_sdk(mode):
+    full = json.loads(ous.make_metadata(mode, 64))
+    reduced = {k: full[k] for k in ("beam_altitude_angles", "beam_azimuth_angles", "lidar_mode")}
+    text = json.dumps(reduced)
+    info, si = ous.parse_metadata(text, "old.json"), core.SensorInfo(text)
+    assert info.profile == "LEGACY" and info.columns_per_packet == 16 == si.format.columns_per_packet
+    assert list(si.format.pixel_shift_by_row) == info.pixel_shift_by_row.tolist()
+    assert tuple(si.format.column_window) == info.column_window == (0, info.w - 1)
+    assert si.lidar_origin_to_beam_origin_mm == info.lidar_origin_to_beam_origin_mm == 12.163
+    np.testing.assert_array_equal(si.lidar_to_sensor_transform, info.lidar_to_sensor_transform)
+    rng = np.random.default_rng(3)
+    range_mm = rng.integers(1, 100_000, (info.h, info.w)).astype(np.uint32)
+    direction, offset = ous.xyz_lut(info)
+    np.testing.assert_allclose(range_mm[..., None] * 1e-3 * direction + offset, core.XYZLut(si)(range_mm), rtol=0, atol=1e-9)
+
+
+def test_metadata_accepts_bytes_and_reads_identity_fields():
+    text = ous.make_metadata("1024x10", 64, RNG19, "nested", serial=122201000123)
+    info = ous.parse_metadata(text.encode())
+    assert (info.serial, info.init_id, info.prod_line, info.frequency_hz) == (122201000123, 5431292, "OS-1-64", 10)
+    assert info.raw == json.loads(text)
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("{not json", "not valid JSON"),
+        ("[1, 2]", "JSON object"),
+        (json.dumps({"lidar_mode": "1024x10"}), "beam_altitude_angles"),
+        (json.dumps({"beam_altitude_angles": [1.0, 2.0], "lidar_mode": "1024x10"}), "beam_azimuth_angles"),
+        (json.dumps({"beam_altitude_angles": [1.0, 2.0], "beam_azimuth_angles": [1.0], "lidar_mode": "1024x10"}), "2 finite numbers"),
+        (json.dumps({"beam_altitude_angles": [1.0], "beam_azimuth_angles": [1.0], "lidar_mode": "999x3"}), "lidar_mode"),
+        (json.dumps({"beam_altitude_angles": ["a"], "beam_azimuth_angles": [1.0], "lidar_mode": "1024x10"}), "beam_altitude_angles"),
+    ],
+)
+def test_bad_metadata_is_an_input_error_naming_the_source(text, expected):
+    with pytest.raises(InputError, match=r"^seq_data\.h5:/ouster/metadata: .*" + expected):
+        ous.parse_metadata(text, "seq_data.h5:/ouster/metadata")
+
+
+@pytest.mark.parametrize(
+    "edit, expected",
+    [
+        (lambda d: d["data_format"].update(udp_profile_lidar="RNG15_RFL8_NIR8"), "udp_profile_lidar"),
+        (lambda d: d["data_format"].update(pixels_per_column=32), "pixels_per_column"),
+        (lambda d: d["data_format"].update(columns_per_frame=2048), "columns_per_frame"),
+        (lambda d: d["data_format"].update(columns_per_packet=15), "columns_per_packet"),
+        (lambda d: d["data_format"].update(pixel_shift_by_row=[0, 1]), "pixel_shift_by_row"),
+        (lambda d: d["data_format"].update(column_window=[0, 5000]), "column_window"),
+        (lambda d: d.update(lidar_to_sensor_transform=[1, 0, 0]), "lidar_to_sensor_transform"),
+    ],
+)
+def test_inconsistent_metadata_is_an_input_error(edit, expected):
+    doc = json.loads(ous.make_metadata("1024x10", 64))
+    edit(doc)
+    with pytest.raises(InputError, match=r"^meta\.json: .*" + expected):
+        ous.parse_metadata(json.dumps(doc), "meta.json")
+
+
+# ---------------------------------------------------------------------------------------------
+# Decoding ouster-sdk's packets
+
+
+@pytest.mark.parametrize("mode, beams, profile, shape", DECODE_CASES)
+def test_decode_matches_ouster_sdk(mode, beams, profile, shape):
+    rng = np.random.default_rng(beams * 7 + len(mode))
+    text = ous.make_metadata(mode, beams, profile, shape)
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    fields = random_fields(info.h, info.w, profile, rng)
+    ts = column_times(info.w, rng)
+    status = (rng.random(info.w) > 0.05).astype(np.uint32)
+    packets = sdk_packets(si, fields, ts, status, frame_id=1234, init_id=info.init_id, serial=info.serial)
+    assert packets.shape == (info.packets_per_frame, info.packet_size)
+    # one lost packet, and the rest out of order: columns must still land by measurement id
+    kept = np.delete(packets, 3, axis=0)[rng.permutation(info.packets_per_frame - 1)]
+    # flag bits above the range field must not leak into ranges
+    range_pos = (ous.RNG19_HEADER_BYTES if profile == RNG19 else 0) + (12 if profile == RNG19 else 16)
+    col_size = info.packet_size // info.columns_per_packet if profile == "LEGACY" else 12 + 12 * info.h
+    for c in range(info.columns_per_packet):
+        top_byte = range_pos + c * col_size + 12 * np.arange(info.h) + 3
+        kept[:, top_byte] |= np.uint8(0xE0)
+    stored = with_trailing_byte(kept, rng)
+
+    sweep = ous.decode_sweep(stored, info, "test.h5")
+    truth = sdk_decode(si, stored)
+
+    for sdk_name, our_name in FIELDS:
+        np.testing.assert_array_equal(getattr(sweep, our_name), truth.field(sdk_name), err_msg=our_name)
+    np.testing.assert_array_equal(sweep.timestamps_ns, truth.timestamp)
+    np.testing.assert_array_equal(sweep.measurement_ids, truth.measurement_id)
+    np.testing.assert_array_equal(sweep.column_valid, (truth.status & 1) == 1)
+    np.testing.assert_array_equal(sweep.status & 1, truth.status & 1)
+    lost = np.zeros(info.w, bool)
+    lost[3 * info.columns_per_packet : 4 * info.columns_per_packet] = True
+    np.testing.assert_array_equal(sweep.column_valid, (status == 1) & ~lost)
+    np.testing.assert_array_equal(sweep.valid, (truth.field("RANGE") > 0) & sweep.column_valid[None, :])
+    assert sweep.frame_id == 1234
+    # ranges the sensor sent are what came out, in every column that arrived valid
+    np.testing.assert_array_equal(sweep.range_mm[:, sweep.column_valid], fields["range_mm"][:, sweep.column_valid])
+    assert sweep.range_mm.dtype == np.uint32 and sweep.signal.dtype == np.uint16
+    assert sweep.timestamps_ns.dtype == np.uint64 and sweep.measurement_ids.dtype == np.uint16
+
+    sdk_xyz = core.XYZLut(si)(truth.field("RANGE"))
+    np.testing.assert_allclose(sweep.xyz[sweep.valid], sdk_xyz[sweep.valid], rtol=0, atol=1e-6)
+    assert not sweep.xyz[~sweep.valid].any()
+
+
+def test_decode_accepts_exact_packet_size_too():
+    rng = np.random.default_rng(11)
+    text = ous.make_metadata("1024x10", 64)
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    fields = random_fields(info.h, info.w, "LEGACY", rng)
+    ts = column_times(info.w, rng)
+    packets = sdk_packets(si, fields, ts, np.ones(info.w, np.uint32), 7, info.init_id, info.serial)
+    exact, padded = ous.decode_sweep(packets, info), ous.decode_sweep(with_trailing_byte(packets, rng), info)
+    np.testing.assert_array_equal(exact.range_mm, fields["range_mm"])
+    np.testing.assert_array_equal(exact.range_mm, padded.range_mm)
+    np.testing.assert_array_equal(exact.xyz, padded.xyz)
+    np.testing.assert_array_equal(exact.timestamps_ns, ts)
+
+
+def test_decode_of_no_packets_is_an_empty_sweep():
+    info = ous.parse_metadata(ous.make_metadata("512x10", 16))
+    sweep = ous.decode_sweep(np.zeros((0, info.packet_size + 1), np.uint8), info)
+    assert sweep.frame_id == -1 and not sweep.valid.any() and not sweep.timestamps_ns.any()
+    assert sweep.xyz.shape == (16, 512, 3)
+
+
+@pytest.mark.parametrize("bad_width", [12607, 12610, 12544])
+def test_wrong_packet_size_is_an_input_error_naming_source_expected_and_got(bad_width):
+    info = ous.parse_metadata(ous.make_metadata("2048x10", 64))
+    packets = np.zeros((128, bad_width), np.uint8)
+    with pytest.raises(InputError, match=rf"^run_data\.h5:/ouster/data: .*{bad_width} bytes, expected 12608 \(or 12609"):
+        ous.decode_sweep(packets, info, "run_data.h5:/ouster/data")
+
+
+def test_packets_must_be_two_dimensional_uint8():
+    info = ous.parse_metadata(ous.make_metadata("512x10", 16))
+    with pytest.raises(InputError, match="^x.h5: .*uint8"):
+        ous.decode_sweep(np.zeros((32, info.packet_size), np.int16), info, "x.h5")
+    with pytest.raises(InputError, match="^x.h5: .*2-D"):
+        ous.decode_sweep(np.zeros(info.packet_size, np.uint8), info, "x.h5")
+
+
+# ---------------------------------------------------------------------------------------------
+# Our encoder
+
+
+@pytest.mark.parametrize("profile", ["LEGACY", RNG19])
+def test_encode_then_decode_is_exact(profile):
+    rng = np.random.default_rng(5)
+    info = ous.parse_metadata(ous.make_metadata("1024x10", 32, profile, serial=992200000777))
+    fields = random_fields(info.h, info.w, profile, rng)
+    if profile == "LEGACY":
+        fields["reflectivity"] = rng.integers(0, 1 << 16, (info.h, info.w)).astype(np.uint16)
+    ts = column_times(info.w, rng)
+    column_valid = rng.random(info.w) > 0.1
+    packets = ous.encode_sweep(fields["range_mm"], info, ts, frame_id=517, column_valid=column_valid,
+                               reflectivity=fields["reflectivity"], signal=fields["signal"], nearir=fields["nearir"])  # fmt: skip
+    assert packets.shape == (info.packets_per_frame, info.packet_size) and packets.dtype == np.uint8
+    sweep = ous.decode_sweep(with_trailing_byte(packets, rng), info)
+    for name in ("range_mm", "reflectivity", "signal", "nearir"):
+        np.testing.assert_array_equal(getattr(sweep, name), np.where(column_valid, fields[name], 0), err_msg=name)
+    np.testing.assert_array_equal(sweep.timestamps_ns, np.where(column_valid, ts, 0))
+    np.testing.assert_array_equal(sweep.measurement_ids, np.where(column_valid, np.arange(info.w), 0))
+    np.testing.assert_array_equal(sweep.column_valid, column_valid)
+    np.testing.assert_array_equal(sweep.valid, (fields["range_mm"] > 0) & column_valid)
+    assert sweep.frame_id == 517
+
+
+@pytest.mark.parametrize("mode, beams, profile, shape", DECODE_CASES[:4])
+def test_our_packets_read_by_ouster_sdk(mode, beams, profile, shape):
+    rng = np.random.default_rng(17)
+    text = ous.make_metadata(mode, beams, profile, shape)
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    fields = random_fields(info.h, info.w, profile, rng)
+    ts = column_times(info.w, rng)
+    column_valid = rng.random(info.w) > 0.05
+    packets = ous.encode_sweep(fields["range_mm"], info, ts, frame_id=42, column_valid=column_valid,
+                               reflectivity=fields["reflectivity"], signal=fields["signal"], nearir=fields["nearir"])  # fmt: skip
+    truth = sdk_decode(si, packets)
+    for sdk_name, our_name in FIELDS:
+        np.testing.assert_array_equal(truth.field(sdk_name), np.where(column_valid, fields[our_name], 0), err_msg=our_name)
+    np.testing.assert_array_equal(truth.timestamp, np.where(column_valid, ts, 0))
+    np.testing.assert_array_equal(truth.measurement_id, np.where(column_valid, np.arange(info.w), 0))
+    np.testing.assert_array_equal(truth.status & 1, column_valid)
+    assert truth.frame_id == 42
+
+    pf = core.PacketFormat(si)
+    for row in packets[:3]:
+        assert pf.frame_id(row) == 42
+        if profile == RNG19:
+            assert (pf.packet_type(row), pf.init_id(row), pf.prod_sn(row)) == (1, info.init_id, info.serial)
+            assert not row[-ous.RNG19_FOOTER_BYTES :].any()
+    if profile == "LEGACY":
+        col_size = 16 + 12 * info.h + 4
+        blocks = packets.reshape(-1, col_size)
+        encoder = blocks[:, 12:16].copy().view("<u4").ravel()
+        np.testing.assert_array_equal(encoder, np.arange(info.w) * 90112 // info.w)
+
+
+def test_encode_defaults_mark_the_column_window_valid():
+    doc = json.loads(ous.make_metadata("512x10", 16))
+    doc["data_format"]["column_window"] = [400, 99]  # wraps past column 511
+    info = ous.parse_metadata(json.dumps(doc))
+    in_window = (np.arange(512) >= 400) | (np.arange(512) <= 99)
+    range_mm = np.full((16, 512), 5000, np.uint32)
+    packets = ous.encode_sweep(range_mm, info, np.arange(512, dtype=np.uint64) + 1)
+    np.testing.assert_array_equal(ous.decode_sweep(packets, info).valid, np.broadcast_to(in_window, (16, 512)))
+    # a column the sensor marks valid outside the window still is not a usable return
+    all_valid = ous.encode_sweep(range_mm, info, np.arange(512, dtype=np.uint64) + 1, column_valid=np.ones(512, bool))
+    sweep = ous.decode_sweep(all_valid, info)
+    assert sweep.column_valid.all()
+    np.testing.assert_array_equal(sweep.valid, np.broadcast_to(in_window, (16, 512)))
+
+
+def test_encode_rejects_values_the_profile_cannot_hold():
+    info = ous.parse_metadata(ous.make_metadata("512x10", 16, RNG19))
+    ts = np.zeros(512, np.uint64)
+    with pytest.raises(ValueError, match="range_mm"):
+        ous.encode_sweep(np.full((16, 512), 1 << 19), info, ts)
+    with pytest.raises(ValueError, match="reflectivity"):
+        ous.encode_sweep(np.zeros((16, 512)), info, ts, reflectivity=np.full((16, 512), 256))
+    with pytest.raises(ValueError, match="timestamps_ns"):
+        ous.encode_sweep(np.zeros((16, 512)), info, ts[:-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# XYZ and destagger
+
+
+def test_xyz_lut_is_unit_directions_cached_and_matches_ouster_sdk():
+    text = ous.make_metadata("1024x10", 64, shape="nested")
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    direction, offset = ous.xyz_lut(info)
+    assert ous.xyz_lut(info)[0] is direction
+    np.testing.assert_allclose(np.linalg.norm(direction, axis=-1), 1.0, rtol=0, atol=1e-12)
+    range_mm = np.random.default_rng(2).integers(0, 300_000, (info.h, info.w)).astype(np.uint32)
+    ours = range_mm[..., None] * 1e-3 * direction + offset
+    theirs = core.XYZLut(si)(range_mm)
+    hit = range_mm > 0
+    np.testing.assert_allclose(ours[hit], theirs[hit], rtol=0, atol=1e-9)
+
+
+def test_xyz_follows_a_beam_to_lidar_z_offset_like_ouster_sdk():
+    doc = json.loads(ous.make_metadata("512x10", 32, RNG19, "nested"))
+    doc["beam_intrinsics"]["beam_to_lidar_transform"] = [1, 0, 0, 27.67, 0, 1, 0, 0, 0, 0, 1, 14.3, 0, 0, 0, 1]
+    text = json.dumps(doc)
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    range_mm = np.random.default_rng(4).integers(1, 300_000, (info.h, info.w)).astype(np.uint32)
+    direction, offset = ous.xyz_lut(info)
+    np.testing.assert_allclose(range_mm[..., None] * 1e-3 * direction + offset, core.XYZLut(si)(range_mm), rtol=0, atol=1e-9)
+    assert ous.parse_metadata(info.to_json_flat()) == info
+
+
+@pytest.mark.parametrize("mode, beams", [("2048x10", 64), ("512x10", 32)])
+def test_destagger_matches_ouster_sdk(mode, beams):
+    text = ous.make_metadata(mode, beams)
+    info, si = ous.parse_metadata(text), core.SensorInfo(text)
+    rng = np.random.default_rng(8)
+    image = rng.integers(0, 1 << 20, (info.h, info.w)).astype(np.uint32)
+    np.testing.assert_array_equal(ous.destagger(image, info), core.destagger(si, image))
+    np.testing.assert_array_equal(ous.destagger(image, info, inverse=True), core.destagger(si, image, inverse=True))
+    xyz = rng.random((info.h, info.w, 3))
+    np.testing.assert_array_equal(ous.destagger(xyz, info), core.destagger(si, xyz))
+    np.testing.assert_array_equal(ous.destagger(ous.destagger(xyz, info), info, inverse=True), xyz)
