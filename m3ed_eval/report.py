@@ -1,0 +1,177 @@
+"""Writers for a run's outputs (steps.csv, summary.csv, timing.csv, config.json) and the printed table.
+
+CSV: RFC 4180 through the csv module, '\\n' line ends, dot decimal, floats as Python's shortest
+round-trip repr, so identical inputs give byte-identical files.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from .errors import InputError
+
+LINE_END = "\n"
+
+SUMMARY_BASE_COLUMNS = (
+    "dataset", "noise", "learner", "steps", "rays", "mae", "mae_view",
+    "reduction_pct", "regret", "clipped_pct", "skipped_scans", "complete",
+)
+TIMING_COLUMNS = ("noise", "kind", "step", "scan_index", "seconds", "scans_per_s")
+DISPLAY_NAMES = {"baseline": "Baseline", "apg": "Ours (apg)", "ogd": "OGD", "hindsight": "Hindsight (best fixed)"}
+
+
+def steps_columns(learners) -> list[str]:
+    """steps.csv header for the online learners, in DESIGN.md section 8 order."""
+    return (
+        ["noise", "step", "scan_index", "t_us", "n_points", "n_rays", "expected_sum", "realized_sum", "realized_raw_sum"]
+        + [f"estimate_sum_{name}" for name in learners]
+        + [f"mae_{name}" for name in learners]
+        + ["known_voxels", "map_entropy_bits"]
+    )
+
+
+def fmt(value) -> str:
+    """One CSV cell: blank for None/NaN, true/false, integers as is, floats as shortest repr."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if hasattr(value, "item"):  # numpy scalar
+        return fmt(value.item())
+    if isinstance(value, float):
+        if math.isnan(value):
+            return ""
+        return repr(value)
+    return str(value)
+
+
+def check_writable(out_dir: str | Path) -> Path:
+    """Create `out_dir` if needed and prove a file can be written there; InputError naming --out."""
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    return out
+
+
+class CsvRowWriter:
+    """A CSV file written row by row and flushed after each row (it survives a crash)."""
+
+    def __init__(self, path: str | Path, columns):
+        self.path = Path(path)
+        self.columns = list(columns)
+        self._fh = open(self.path, "w", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._fh, lineterminator=LINE_END)
+        self._writer.writerow(self.columns)
+        self._fh.flush()
+
+    def write(self, row: dict) -> None:
+        self._writer.writerow([fmt(row.get(c)) for c in self.columns])
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_csv_atomic(path: str | Path, columns, rows) -> None:
+    """A whole CSV written to a temporary name and renamed, so it is never seen half-written."""
+    import io
+
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator=LINE_END)
+    writer.writerow(list(columns))
+    for row in rows:
+        writer.writerow([fmt(row.get(c)) for c in columns])
+    _atomic_write_text(Path(path), buf.getvalue())
+
+
+def write_json_atomic(path: str | Path, obj) -> None:
+    """JSON with sorted keys and a trailing newline, written atomically."""
+    _atomic_write_text(Path(path), json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+
+
+def _json_default(value):
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def sha256_text(text) -> str | None:
+    """sha256 hex digest of a metadata string (bytes, str, or a dict dumped with sorted keys)."""
+    if text is None:
+        return None
+    if isinstance(text, dict):
+        text = json.dumps(text, sort_keys=True)
+    if isinstance(text, str):
+        text = text.encode("utf-8")
+    return hashlib.sha256(bytes(text)).hexdigest()
+
+
+def input_file_record(path: str | Path, metadata_text=None) -> dict:
+    """{path, size_bytes, metadata_sha256} for config.json."""
+    p = Path(path)
+    size = p.stat().st_size if p.is_file() else sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    return {"path": str(p), "size_bytes": int(size), "metadata_sha256": sha256_text(metadata_text)}
+
+
+def format_table(summary_rows, noises, unit: str = "", title_extra: str = "") -> str:
+    """The paper-style table: a row per learner, a column per noise type, mean error per ray,
+    then the reduction of Ours (apg) against Baseline in percent."""
+    by_key = {(r["noise"], r["learner"]): r for r in summary_rows}
+    learners = []
+    for r in summary_rows:
+        if r["learner"] not in learners:
+            learners.append(r["learner"])
+    names = [DISPLAY_NAMES.get(name, name) for name in learners]
+    label_w = max([len("Reduction, Ours vs Baseline (%)")] + [len(n) for n in names])
+    col_w = max(10, max(len(n) for n in noises) + 2)
+
+    def cell(value, spec):
+        return (format(value, spec) if value is not None and not _isnan(value) else "-").rjust(col_w)
+
+    lines = [f"Mean estimation error per ray{(' (' + unit + ')') if unit else ''}{title_extra}"]
+    lines.append(" " * label_w + "".join(n.rjust(col_w) for n in noises))
+    for name, label in zip(learners, names):
+        vals = [by_key.get((n, name), {}).get("mae") for n in noises]
+        lines.append(label.ljust(label_w) + "".join(cell(v, ".4f") for v in vals))
+    if "apg" in learners and "baseline" in learners:
+        vals = [by_key.get((n, "apg"), {}).get("reduction_pct") for n in noises]
+        lines.append("Reduction, Ours vs Baseline (%)".ljust(label_w) + "".join(cell(v, ".1f") for v in vals))
+    return "\n".join(lines)
+
+
+def _isnan(value) -> bool:
+    return isinstance(value, float) and math.isnan(value)
