@@ -28,6 +28,75 @@ def cli(ctx: click.Context, debug: bool, quiet: bool) -> None:
 # --- info / synth commands (datasets): insert below this line ---
 
 
+def _echo_description(description: dict, indent: int = 0) -> None:
+    """Print a reader's describe() dict as aligned `key: value` lines (nested dicts indented)."""
+    width = max((len(k) for k in description), default=0)
+    pad = " " * indent
+    for key, value in description.items():
+        label = key.replace("_", " ")
+        for unit in (" us", " s", " hz"):
+            if label.endswith(unit):
+                label = f"{label[: -len(unit)]} ({unit.strip().replace('hz', 'Hz')})"
+        if isinstance(value, dict):
+            click.echo(f"{pad}{label}:")
+            _echo_description(value, indent + 2)
+            continue
+        if isinstance(value, (list, tuple)):
+            value = ", ".join(str(v) for v in value)
+        elif isinstance(value, bool):
+            value = "yes" if value else "no"
+        click.echo(f"{pad}{label + ':':<{width + 2}}{value}")
+
+
+@cli.command()
+@click.argument("data", type=click.Path(path_type=str))
+@click.option("--poses", type=click.Path(path_type=str), default=None, help="Pose file (default: <seq>_pose_gt.h5 beside DATA).")
+@click.option("--deskew/--no-deskew", default=True, show_default=True, help="Count skips as a run with this setting would.")
+@click.option("--json", "as_json", is_flag=True, help="Print the description as JSON.")
+def info(data: str, poses: str | None, deskew: bool, as_json: bool) -> None:
+    """Describe a recording: sensor, mode, profile, sweeps, duration, pose coverage, skips."""
+    import json
+
+    from .datasets import open_dataset
+
+    options = {"deskew": deskew}
+    if poses is not None:
+        options["pose_path"] = poses
+    description = open_dataset(data, **options).describe()
+    if as_json:
+        click.echo(json.dumps(description, indent=2, default=str))
+    else:
+        _echo_description(description)
+
+
+@cli.command()
+@click.argument("out_prefix", type=click.Path(path_type=str))
+@click.option("--scans", type=click.IntRange(min=1), default=60, show_default=True, help="Sweeps to simulate (10 per second).")
+@click.option("--mode", type=click.Choice(["512x10", "1024x10", "2048x10"]), default="1024x10", show_default=True)
+@click.option("--beams", type=click.Choice(["16", "32", "64", "128"]), default="64", show_default=True)
+@click.option("--profile", type=click.Choice(["LEGACY", "RNG19_RFL8_SIG16_NIR16"]), default="LEGACY", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seeds the scene layout and the dropout.")
+@click.option("--scene", type=click.Choice(["town", "flat"]), default="town", show_default=True,
+              help="town: buildings, wall hiding a courtyard, poles, trees, parked and moving cars; flat: ground only.")  # fmt: skip
+@click.option("--speed", type=click.FloatRange(0.0, 30.0), default=5.0, show_default=True, help="Vehicle speed, m/s.")
+@click.option("--metadata-shape", type=click.Choice(["flat", "nested"]), default="flat", show_default=True,
+              help="Ouster metadata document shape (flat = firmware 2.x).")  # fmt: skip
+@click.pass_context
+def synth(ctx, out_prefix, scans, mode, beams, profile, seed, scene, speed, metadata_shape) -> None:
+    """Write a synthetic sequence OUT_PREFIX_data.h5 + OUT_PREFIX_pose_gt.h5 in M3ED layout."""
+    from .datasets.synth import synthesize
+    from .progress import progress
+
+    quiet = ctx.obj.get("quiet", False)
+    data_path, pose_path = synthesize(
+        out_prefix, scans=scans, mode=mode, beams=int(beams), profile=profile, seed=seed, scene=scene,
+        speed_mps=speed, metadata_shape=metadata_shape,
+        progress=lambda it, total, desc: progress(it, total=total, desc=desc, quiet=quiet),
+    )  # fmt: skip
+    click.echo(f"wrote {data_path}")
+    click.echo(f"wrote {pose_path}")
+
+
 # --- run / batch commands (pipeline): insert below this line ---
 
 
