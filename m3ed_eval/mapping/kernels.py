@@ -530,3 +530,29 @@ def count_above(log_odds, known, n_blocks, min_log_odds):
             if known[s, v] and log_odds[s, v] > min_log_odds:
                 n += 1
     return n
+
+
+@njit(cache=True)
+def set_voxels(points, values, inv_res, table_keys, table_vals, block_keys, counters,
+               log_odds, known, totals, start):
+    """Overwrite the log-odds of the voxels holding points (a prior map); resumable."""
+    for i in range(start, points.shape[0]):
+        ix = voxel_key(points[i, 0], inv_res)
+        iy = voxel_key(points[i, 1], inv_res)
+        iz = voxel_key(points[i, 2], inv_res)
+        slot = obtain_block(table_keys, table_vals, block_keys, counters, pack_block(ix, iy, iz))
+        if slot < 0:
+            return i
+        loc = local_index(ix, iy, iz)
+        if known[slot, loc]:
+            totals[2] -= entropy_bits(probability_of(log_odds[slot, loc]))
+            if log_odds[slot, loc] > 0:
+                totals[1] -= 1.0
+        else:
+            totals[0] += 1.0
+            known[slot, loc] = 1
+        log_odds[slot, loc] = values[i]
+        totals[2] += entropy_bits(probability_of(values[i]))
+        if values[i] > 0:
+            totals[1] += 1.0
+    return points.shape[0]

@@ -237,6 +237,28 @@ class OccupancyMap:
                                       + skipped[K.KIND_OUT_OF_BOUNDS]),
             voxels_updated=n_touched, voxels_occupied=n_occupied)
 
+    def set_log_odds(self, points, log_odds):
+        """Set the voxels holding points (M, 3) to known with the given float32 log-odds.
+
+        For prior maps and tests; values must be finite and are stored as given (no clamping).
+        """
+        pts = _as_xyz("points", points)
+        vals = np.ascontiguousarray(np.broadcast_to(np.asarray(log_odds, np.float32),
+                                                    (pts.shape[0],)))
+        ok = np.isfinite(pts).all(axis=1) & np.isfinite(vals)
+        ok &= (np.abs(np.floor(pts.astype(np.float64) * self.inv_resolution))
+               < K.VOXEL_INDEX_LIMIT).all(axis=1)
+        if not ok.all():
+            raise InputError("OccupancyMap.set_log_odds: points and log_odds must be finite "
+                             "and inside the map's key range")
+        start = 0
+        while start < pts.shape[0]:
+            start = K.set_voxels(pts, vals, self.inv_resolution, self._table_keys,
+                                 self._table_vals, self._block_keys, self._counters,
+                                 self._log_odds, self._known, self._totals, start)
+            if start < pts.shape[0]:
+                self._grow_blocks()
+
     # ---- queries -------------------------------------------------------------------------
     def _lookup(self, points):
         pts = _as_xyz("points", points)
