@@ -462,6 +462,17 @@ def _read_le(buf, pos, nbytes):
 
 
 @njit(cache=True, inline="always")
+def _u16(buf, pos):
+    return np.uint32(buf[pos]) | (np.uint32(buf[pos + 1]) << np.uint32(8))
+
+
+@njit(cache=True, inline="always")
+def _u32(buf, pos):
+    lo = np.uint32(buf[pos]) | (np.uint32(buf[pos + 1]) << np.uint32(8))
+    return lo | (np.uint32(buf[pos + 2]) << np.uint32(16)) | (np.uint32(buf[pos + 3]) << np.uint32(24))
+
+
+@njit(cache=True, inline="always")
 def _write_le(buf, pos, nbytes, value):
     v = np.uint64(value)
     for k in range(nbytes):
@@ -479,6 +490,7 @@ def _decode_packets(
     Columns with status bit 0 off or a measurement id >= w are skipped, as ouster-sdk does;
     frame_ids[p] is packet p's frame id, -1 when it had no valid column.
     """
+    mids = np.empty(columns_per_packet, np.int64)
     for p in range(n_packets):
         base = p * stride
         frame_ids[p] = -1
@@ -490,18 +502,26 @@ def _decode_packets(
             col_status = _read_le(buf, col + status_offset, status_bytes)
             mid = int(_read_le(buf, col + 8, 2))
             if (col_status & np.uint64(1)) == 0 or mid >= w:
+                mids[c] = -1
                 continue
+            mids[c] = mid
             frame_ids[p] = packet_frame_id
             timestamps_ns[mid] = _read_le(buf, col, 8)
             measurement_ids[mid] = mid
             status[mid] = col_status
             column_valid[mid] = True
-            for i in range(h):
-                px = col + chan_offset + 12 * i
-                range_mm[i, mid] = _read_le(buf, px, 4) & range_mask
-                reflectivity[i, mid] = _read_le(buf, px + 4, refl_bytes)
-                signal[i, mid] = _read_le(buf, px + 6, 2)
-                nearir[i, mid] = _read_le(buf, px + 8, 2)
+        # beam-outer order writes each output row in runs of consecutive columns, which is
+        # several times faster than walking down the (h, w) arrays column by column
+        for i in range(h):
+            for c in range(columns_per_packet):
+                mid = mids[c]
+                if mid < 0:
+                    continue
+                px = base + header_bytes + c * col_size + chan_offset + 12 * i
+                range_mm[i, mid] = _u32(buf, px) & range_mask
+                reflectivity[i, mid] = _u16(buf, px + 4) if refl_bytes == 2 else buf[px + 4]
+                signal[i, mid] = _u16(buf, px + 6)
+                nearir[i, mid] = _u16(buf, px + 8)
 
 
 @njit(cache=True)
@@ -596,7 +616,7 @@ def decode_sweep(packets: np.ndarray, info: SensorInfo, source: str = "lidar pac
     _decode_packets(
         np.ascontiguousarray(packets).reshape(-1), n_packets, stride, layout["code"] == 0, h, w,
         info.columns_per_packet, layout["header_bytes"], layout["col_size"], layout["chan_offset"],
-        layout["status_offset"], layout["status_bytes"], np.uint64(layout["range_mask"]), layout["refl_bytes"],
+        layout["status_offset"], layout["status_bytes"], np.uint32(layout["range_mask"]), layout["refl_bytes"],
         range_mm, reflectivity, signal, nearir, timestamps_ns, measurement_ids, status, column_valid, frame_ids,
     )  # fmt: skip
     window = info._cache.get("window_mask")
