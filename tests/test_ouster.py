@@ -150,6 +150,8 @@ def test_reduced_metadata_takes_the_same_defaults_as_ouster_sdk(mode):
 def test_metadata_accepts_bytes_and_reads_identity_fields():
     text = ous.make_metadata("1024x10", 64, RNG19, "nested", serial=122201000123)
     info = ous.parse_metadata(text.encode())
+    assert ous.parse_metadata(np.array([text.encode()], dtype=object)) == info
+    assert ous.parse_metadata(np.bytes_(text.encode())) == info
     assert (info.serial, info.init_id, info.prod_line, info.frequency_hz) == (122201000123, 5431292, "OS-1-64", 10)
     assert info.raw == json.loads(text)
 

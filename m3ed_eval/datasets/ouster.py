@@ -234,6 +234,8 @@ def parse_metadata(text: str | bytes, source: str = "metadata") -> SensorInfo:
     transform and ouster-sdk's default stagger (18, 12, 6, 0 per four beams, scaled by W/1024).
     Bad or incomplete metadata raises InputError naming `source`.
     """
+    if isinstance(text, np.ndarray) and text.size == 1:  # an h5py scalar or 1-element string dataset
+        text = text.reshape(()).item()
     if isinstance(text, (bytes, bytearray, np.bytes_)):
         try:
             text = bytes(text).decode("utf-8")
