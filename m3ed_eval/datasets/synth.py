@@ -270,7 +270,7 @@ def build_scene(kind: str = "town", seed: int = 0, trajectory: Trajectory | None
         return float(x - d * np.sin(yaw)), float(y + d * np.cos(yaw)), float(yaw)
 
     if kind == "town":
-        wall_s0, wall_s1, wall_d = 4.0, 26.0, 6.0
+        wall_s0, wall_s1, wall_d, yard_depth = 2.0, 16.0, 6.0, 14.0
         # Buildings in blocks along both sides; the left side leaves room for the wall/courtyard.
         for side in (-1.0, 1.0):
             s = -25.0
@@ -280,22 +280,26 @@ def build_scene(kind: str = "town", seed: int = 0, trajectory: Trajectory | None
                 height = rng.uniform(5.0, 15.0)
                 d = side * (rng.uniform(11.0, 14.0) + depth / 2)
                 if side > 0 and s + width > wall_s0 - 2 and s < wall_s1 + 8:
-                    d = side * (24.0 + depth / 2)  # behind the courtyard
+                    d = side * (wall_d + yard_depth + 4.0 + depth / 2)  # behind the courtyard
                 x, y, yaw = at(s + width / 2, d)
                 boxes.append(_box(x, y, width / 2, depth / 2, 0.0, height, yaw + rng.uniform(-0.05, 0.05)))
                 box_labels.append("building")
                 s += width + rng.uniform(2.0, 6.0)
-        # The occluder and what it hides.
+        # The occluder: an L of walls (along the road, and across at its start) hiding a courtyard
+        # that opens only towards its far end, so its contents show once the vehicle is past.
         x, y, yaw = at(0.5 * (wall_s0 + wall_s1), wall_d)
         boxes.append(_box(x, y, 0.5 * (wall_s1 - wall_s0), 0.2, 0.0, 3.2, yaw))
         box_labels.append("wall")
+        x, y, yaw = at(wall_s0, wall_d + yard_depth / 2)
+        boxes.append(_box(x, y, 0.2, yard_depth / 2, 0.0, 3.2, yaw))
+        box_labels.append("wall")
         for k in range(4):
-            x, y, yaw = at(wall_s0 + 3.0 + 5.0 * k, wall_d + rng.uniform(4.0, 12.0))
-            boxes.append(_box(x, y, rng.uniform(0.6, 1.5), rng.uniform(0.6, 1.5), 0.0, rng.uniform(1.0, 2.5), yaw + rng.uniform(0, np.pi)))
+            x, y, yaw = at(wall_s0 + 2.0 + 3.0 * k, wall_d + rng.uniform(3.0, yard_depth - 2.0))
+            boxes.append(_box(x, y, rng.uniform(0.4, 0.9), rng.uniform(0.4, 0.9), 0.0, rng.uniform(1.0, 2.5), yaw + rng.uniform(0, np.pi)))
             box_labels.append("hidden_crate")
         for k in range(3):
-            x, y, _ = at(wall_s0 + 5.0 + 6.0 * k, wall_d + rng.uniform(3.0, 14.0))
-            cyls.append([x, y, rng.uniform(0.3, 0.8), 0.0, rng.uniform(1.0, 2.8)])
+            x, y, _ = at(wall_s0 + 3.5 + 4.0 * k, wall_d + rng.uniform(3.0, yard_depth - 2.0))
+            cyls.append([x, y, rng.uniform(0.3, 0.6), 0.0, rng.uniform(1.0, 2.8)])
             cyl_labels.append("hidden_barrel")
         # Parked cars on the right kerb.
         s = rng.uniform(-5.0, 5.0)
