@@ -183,6 +183,8 @@ def test_bad_metadata_is_an_input_error_naming_the_source(text, expected):
         (lambda d: d["data_format"].update(pixel_shift_by_row=[0, 1]), "pixel_shift_by_row"),
         (lambda d: d["data_format"].update(column_window=[0, 5000]), "column_window"),
         (lambda d: d.update(lidar_to_sensor_transform=[1, 0, 0]), "lidar_to_sensor_transform"),
+        (lambda d: d.update(lidar_origin_to_beam_origin_mm="far"), "lidar_origin_to_beam_origin_mm"),
+        (lambda d: d.update(lidar_mode=[1024, 10]), "lidar_mode"),
     ],
 )
 def test_inconsistent_metadata_is_an_input_error(edit, expected):

@@ -272,12 +272,12 @@ def parse_metadata(text: str | bytes, source: str = "metadata") -> SensorInfo:
     azimuth = _number_list(beams["beam_azimuth_angles"], "beam_azimuth_angles", source, h)
 
     mode = config.get("lidar_mode", doc.get("lidar_mode"))
-    if mode not in LIDAR_MODES:
+    if not isinstance(mode, str) or mode not in LIDAR_MODES:
         raise InputError(f"{source}: Ouster lidar_mode {mode!r} is not one of {', '.join(LIDAR_MODES)}")
     w, frequency_hz = LIDAR_MODES[mode]
 
     profile = fmt.get("udp_profile_lidar", config.get("udp_profile_lidar", "LEGACY"))
-    if profile not in PROFILES:
+    if not isinstance(profile, str) or profile not in PROFILES:
         raise InputError(f"{source}: Ouster udp_profile_lidar {profile!r} is not supported (expected one of {', '.join(PROFILES)})")
 
     if "pixels_per_column" in fmt and _int_field(fmt["pixels_per_column"], "pixels_per_column", source) != h:
@@ -301,14 +301,18 @@ def parse_metadata(text: str | bytes, source: str = "metadata") -> SensorInfo:
     if not all(0 <= c < w and c == v for c, v in zip(column_window, window_arr)):
         raise InputError(f"{source}: Ouster column_window {window!r} must be two column indices in [0, {w - 1}]")
 
-    n_mm = float(beams.get("lidar_origin_to_beam_origin_mm", OS1_BEAM_ORIGIN_MM))
     if "lidar_to_sensor_transform" in lidar_intr:
         lidar_to_sensor = _transform(lidar_intr["lidar_to_sensor_transform"], "lidar_to_sensor_transform", source)
     else:
         lidar_to_sensor = np.array(OS1_LIDAR_TO_SENSOR)
     if "beam_to_lidar_transform" in beams:
         beam_to_lidar = _transform(beams["beam_to_lidar_transform"], "beam_to_lidar_transform", source)
+        n_default = float(beam_to_lidar[0, 3])
     else:
+        n_default = OS1_BEAM_ORIGIN_MM
+    value = beams.get("lidar_origin_to_beam_origin_mm", n_default)
+    n_mm = float(_number_list([value], "lidar_origin_to_beam_origin_mm", source, 1)[0])
+    if "beam_to_lidar_transform" not in beams:
         beam_to_lidar = np.eye(4)
         beam_to_lidar[0, 3] = n_mm
 
