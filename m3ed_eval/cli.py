@@ -103,6 +103,34 @@ def synth(ctx, out_prefix, scans, mode, beams, profile, seed, scene, speed, meta
 # --- convert command (rosbag): insert below this line ---
 
 
+@cli.command()
+@click.argument("bag", type=click.Path(path_type=str))
+@click.argument("out_prefix", type=click.Path(path_type=str))
+@click.option("--lidar-topic", default=None, help="Ouster packet topic (default: the only one in the bag).")
+@click.option("--pose-topic", default=None, help="Odometry / PoseStamped / TF topic (default: the only pose topic, else TF).")
+@click.option("--world-frame", default=None, help="TF frame of the world (default: the root of the LiDAR frame's tree).")
+@click.option("--extrinsic", type=click.Path(path_type=str), default=None,
+              help="4x4 sensor pose in the pose's child frame: a .npy or text file of 16 numbers.")  # fmt: skip
+@click.option("--metadata", "metadata_path", type=click.Path(path_type=str), default=None,
+              help="Ouster metadata JSON file (default: the bag's metadata topic).")  # fmt: skip
+@click.option("--poses", "pose_path", type=click.Path(path_type=str), default=None, help="M3ED pose_gt.h5 file instead of the bag's poses.")
+@click.pass_context
+def convert(ctx, bag, out_prefix, lidar_topic, pose_topic, world_frame, extrinsic, metadata_path, pose_path) -> None:
+    """Convert an Ouster packet bag to OUT_PREFIX_data.h5 + OUT_PREFIX_pose_gt.h5 (M3ED layout)."""
+    from pathlib import Path
+
+    from .datasets.rosbag import convert_bag
+
+    if not Path(bag).exists():
+        raise InputError(f"{bag}: no such file or directory")
+    summary = convert_bag(
+        bag, out_prefix, quiet=ctx.obj.get("quiet", False), lidar_topic=lidar_topic, pose_topic=pose_topic,
+        world_frame=world_frame, extrinsic=extrinsic, metadata_path=metadata_path, pose_path=pose_path,
+    )  # fmt: skip
+    click.echo(f"wrote {summary['data']} ({summary['sweeps']} sweeps, {summary['incomplete_sweeps']} incomplete dropped)")
+    click.echo(f"wrote {summary['poses']} ({summary['pose_count']} poses from {summary['pose_source']}, world = first sweep's sensor frame)")
+
+
 def _debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv
 

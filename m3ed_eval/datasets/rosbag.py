@@ -1,0 +1,471 @@
+"""ROS 1 / ROS 2 bags (sqlite3, mcap) as a scan source: Ouster packets or PointCloud2, posed by
+Odometry, PoseStamped or TF; and the conversion of packet bags to M3ED files.
+
+Poses are read in a first pass (they are small); LiDAR messages are streamed one sweep at a time.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
+from .poses import PoseTable, invert_rigid
+from .rosbag_cloud import parse_cloud
+from .rosbag_io import (
+    CLOUD_TYPE,
+    PACKET_TYPES,
+    POSE_TYPES,
+    STRING_TYPE,
+    TF_TYPE,
+    iter_messages,
+    open_bag,
+    topic_table,
+)
+from .rosbag_packets import PacketFramer
+from .rosbag_poses import load_extrinsic, read_pose_topic, read_tf
+from .scan import Scan
+
+__all__ = ["RosbagDataset", "convert_bag"]
+
+# The frame Ouster drivers give their points (decode_sweep's XYZ is in it) for packet bags.
+PACKET_SENSOR_FRAME = "os_sensor"
+# Packet column times further than this from the bag's receive time are on another clock
+# (a sensor not synchronised to ROS time counts from power-on).
+CLOCK_TOLERANCE_US = 1_000_000.0
+LIDAR_TYPES = (*PACKET_TYPES, CLOUD_TYPE)
+
+
+def _short_type(msgtype: str) -> str:
+    return msgtype.replace("/msg/", "/")
+
+
+class RosbagDataset:
+    """Scans from a ROS bag, with the interface of M3EDDataset.
+
+    LiDAR: an Ouster packet topic (ouster_ros / ouster_sensor_msgs PacketMsg, with the sensor
+    metadata from a std_msgs/String topic or `metadata_path`) or a sensor_msgs/PointCloud2 topic.
+    Poses, T_world_sensor: `pose_path` (an M3ED pose_gt.h5), a nav_msgs/Odometry,
+    geometry_msgs/PoseStamped or PoseWithCovarianceStamped topic, or the TF chain from
+    `world_frame` (default: the root of the tree) to the LiDAR frame (the clouds'
+    header.frame_id, `os_sensor` for packets). `extrinsic` (4x4, or a .npy / text file of 16
+    numbers) places the sensor in the pose's child frame: T_world_sensor = T_world_child @ E.
+    Topic choice: with no lidar_topic / pose_topic the only topic of a suitable type is taken;
+    pose topics are preferred to TF unless world_frame is given.
+
+    Packet sweeps (runs of one frame id) are numbered in bag order, incomplete ones included
+    (they are skipped and counted); clouds by message order. `start`/`stop`/`step` select by that number; `len()` counts the selection
+    (for packet bags after one pass over the packets without decoding them). Skips are counted
+    in `skipped`: "incomplete_sweep", "outside_pose_table", "no_valid_columns", "empty_cloud".
+    """
+
+    def __init__(
+        self,
+        path,
+        lidar_topic: str | None = None,
+        pose_topic: str | None = None,
+        world_frame: str | None = None,
+        extrinsic=None,
+        deskew: bool = True,
+        start: int = 0,
+        stop: int | None = None,
+        step: int = 1,
+        pose_path=None,
+        metadata_path=None,
+        **unknown,
+    ):
+        self.path = Path(path)
+        if unknown:
+            raise InputError(f"{self.path}: option(s) {', '.join(sorted(unknown))} do not apply to ROS bags")
+        if step is None or int(step) < 1 or int(start or 0) < 0 or (stop is not None and int(stop) < 0):
+            raise InputError(f"{self.path}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
+        self.start, self.stop, self.step = int(start or 0), None if stop is None else int(stop), int(step)
+        self.deskew = bool(deskew)
+        self.name = self.path.stem if self.path.is_file() else self.path.name
+        self.skipped: dict[str, int] = {}
+        self.extrinsic = load_extrinsic(extrinsic)
+        self._extrinsic_arg = extrinsic
+        self.pose_path = Path(pose_path) if pose_path is not None else None
+        self.metadata_path = Path(metadata_path) if metadata_path is not None else None
+        self.world_frame = world_frame
+        self._n_sweeps: int | None = None
+        self.clock = "packet timestamps"
+        with open_bag(self.path) as reader:
+            self.format = self._format(reader)
+            self.topics = topic_table(reader)
+            self.duration_s = max(reader.duration, 0) * 1e-9 if reader.message_count else 0.0
+            self.lidar_topic = self._choose_lidar(lidar_topic)
+            self.lidar_type = self.topics[self.lidar_topic]["type"]
+            self.is_packets = self.lidar_type in PACKET_TYPES
+            self.info: SensorInfo | None = None
+            self.metadata_topic: str | None = None
+            if self.is_packets:
+                self.metadata_text = self._read_metadata(reader)
+                source = str(self.metadata_path) if self.metadata_path else f"{self.path}:{self.metadata_topic}"
+                self.info = parse_metadata(self.metadata_text, source=source)
+                self.lidar_frame = PACKET_SENSOR_FRAME
+            else:
+                self.lidar_frame = self._first_cloud_frame(reader)
+            self.poses, self.pose_source = self._read_poses(reader, pose_topic)
+
+    # ------------------------------------------------------------------ discovery
+
+    def _format(self, reader) -> str:
+        if not reader.is2:
+            return "ROS 1 bag"
+        storage = reader.readers[0].metadata.get("storage_identifier", "?")
+        return f"ROS 2 bag ({storage})"
+
+    def _listing(self, types) -> str:
+        found = [f"{t} ({_short_type(e['type'])})" for t, e in sorted(self.topics.items()) if e["type"] in types]
+        return ", ".join(found)
+
+    def _choose_lidar(self, lidar_topic: str | None) -> str:
+        if lidar_topic is not None:
+            entry = self.topics.get(lidar_topic)
+            if entry is None:
+                raise InputError(f"{self.path}: --lidar-topic {lidar_topic} is not in the bag; LiDAR topics: {self._listing(LIDAR_TYPES) or 'none'}")
+            if entry["type"] not in LIDAR_TYPES:
+                raise InputError(
+                    f"{self.path}: --lidar-topic {lidar_topic} is {_short_type(entry['type'])}; expected "
+                    f"sensor_msgs/PointCloud2 or an Ouster PacketMsg"
+                )
+            return lidar_topic
+        candidates = sorted(t for t, e in self.topics.items() if e["type"] in LIDAR_TYPES)
+        if not candidates:
+            have = ", ".join(f"{t} ({_short_type(e['type'])})" for t, e in sorted(self.topics.items())) or "none"
+            raise InputError(
+                f"{self.path}: no LiDAR topic (expected sensor_msgs/PointCloud2 or ouster_ros/PacketMsg); topics: {have}"
+            )
+        if len(candidates) > 1:
+            raise InputError(f"{self.path}: several LiDAR topics: {self._listing(LIDAR_TYPES)}; choose one with --lidar-topic")
+        return candidates[0]
+
+    def _read_metadata(self, reader) -> str:
+        if self.metadata_path is not None:
+            if not self.metadata_path.is_file():
+                raise InputError(f"{self.metadata_path}: --metadata file not found")
+            return self.metadata_path.read_text(encoding="utf-8", errors="replace")
+        strings = [t for t, e in self.topics.items() if e["type"] == STRING_TYPE and "metadata" in t.rsplit("/", 1)[-1]]
+        namespace = self.lidar_topic.rsplit("/", 1)[0]
+        same_ns = [t for t in strings if t.rsplit("/", 1)[0] == namespace]
+        chosen = same_ns if len(same_ns) == 1 else strings
+        if len(chosen) != 1:
+            what = "no std_msgs/String metadata topic" if not chosen else f"several metadata topics ({', '.join(sorted(chosen))})"
+            raise InputError(
+                f"{self.path}: Ouster packet topic {self.lidar_topic} needs the sensor metadata: {what}; pass --metadata FILE"
+            )
+        self.metadata_topic = chosen[0]
+        for _, _, _, msg in iter_messages(reader, self.path, [self.metadata_topic]):
+            if msg.data.strip():
+                return msg.data
+        raise InputError(f"{self.path}: metadata topic {self.metadata_topic} holds no metadata text; pass --metadata FILE")
+
+    def _first_cloud_frame(self, reader) -> str:
+        """The first cloud's frame id; the cloud is parsed so that bad fields fail up front."""
+        for _, _, _, msg in iter_messages(reader, self.path, [self.lidar_topic]):
+            return parse_cloud(msg, f"{self.path}:{self.lidar_topic} message 0").frame_id
+        return ""
+
+    def _read_poses(self, reader, pose_topic: str | None) -> tuple[PoseTable, str]:
+        if self.pose_path is not None:
+            from .m3ed import read_pose_table
+
+            table = read_pose_table(self.pose_path)
+            if self.extrinsic is not None:
+                table = PoseTable(table.ts_us, table.T @ self.extrinsic, source=table.source)
+            return table, f"pose file {self.pose_path}"
+        tf_topics = sorted(t for t, e in self.topics.items() if e["type"] == TF_TYPE)
+        static = {t for t in tf_topics if t.endswith("tf_static")}
+        if pose_topic is not None:
+            entry = self.topics.get(pose_topic)
+            if entry is None:
+                raise InputError(
+                    f"{self.path}: --pose-topic {pose_topic} is not in the bag; pose topics: "
+                    f"{self._listing((*POSE_TYPES, TF_TYPE)) or 'none'}"
+                )
+            if entry["type"] in POSE_TYPES:
+                return self._pose_topic_table(reader, pose_topic)
+            if entry["type"] == TF_TYPE:
+                return self._tf_table(reader, sorted({pose_topic} | static), static)
+            raise InputError(
+                f"{self.path}: --pose-topic {pose_topic} is {_short_type(entry['type'])}; expected nav_msgs/Odometry, "
+                f"geometry_msgs/PoseStamped, PoseWithCovarianceStamped or tf2_msgs/TFMessage"
+            )
+        candidates = sorted(t for t, e in self.topics.items() if e["type"] in POSE_TYPES)
+        if tf_topics and (self.world_frame is not None or not candidates):
+            return self._tf_table(reader, tf_topics, static)
+        if not candidates:
+            raise InputError(
+                f"{self.path}: no pose source: expected a nav_msgs/Odometry, geometry_msgs/PoseStamped or /tf topic, "
+                f"or --poses FILE"
+            )
+        if len(candidates) > 1:
+            raise InputError(f"{self.path}: several pose topics: {self._listing(POSE_TYPES)}; choose one with --pose-topic")
+        return self._pose_topic_table(reader, candidates[0])
+
+    def _pose_topic_table(self, reader, topic: str) -> tuple[PoseTable, str]:
+        msgtype = self.topics[topic]["type"]
+        return read_pose_topic(reader, self.path, topic, msgtype, self.extrinsic), f"{topic} ({_short_type(msgtype)})"
+
+    def _tf_table(self, reader, topics: list[str], static: set[str]) -> tuple[PoseTable, str]:
+        if not self.lidar_frame:
+            raise InputError(f"{self.path}: the clouds on {self.lidar_topic} have no header.frame_id to look up in TF")
+        table, world = read_tf(reader, self.path, topics, static, self.world_frame, self.lidar_frame, self.extrinsic)
+        self.world_frame = world
+        return table, f"TF {world} -> {self.lidar_frame} ({', '.join(topics)})"
+
+    # ------------------------------------------------------------------ selection and size
+
+    def _selected(self, k: int) -> bool:
+        return k >= self.start and (self.stop is None or k < self.stop) and (k - self.start) % self.step == 0
+
+    def _past_stop(self, k: int) -> bool:
+        return self.stop is not None and k >= self.stop
+
+    @property
+    def n_sweeps(self) -> int:
+        """Sweeps (packets, complete or not) or messages (clouds) in the bag, before selection."""
+        if self._n_sweeps is None:
+            if self.is_packets:
+                with open_bag(self.path) as reader:
+                    framer = PacketFramer(self.info, f"{self.path}:{self.lidar_topic}")
+                    self._n_sweeps = sum(1 for _ in framer.sweeps(self._packet_buffers(reader)))
+            else:
+                self._n_sweeps = int(self.topics[self.lidar_topic]["count"])
+        return self._n_sweeps
+
+    def __len__(self) -> int:
+        return len(range(self.n_sweeps)[slice(self.start, self.stop, self.step)])
+
+    def input_files(self) -> list[Path]:
+        files = [p for p in sorted(self.path.iterdir()) if p.is_file()] if self.path.is_dir() else [self.path]
+        for extra in (self.pose_path, self.metadata_path):
+            if extra is not None:
+                files.append(extra)
+        if isinstance(self._extrinsic_arg, (str, Path)):
+            files.append(Path(self._extrinsic_arg))
+        return files
+
+    def describe(self) -> dict:
+        """What `apgame-eval info` prints: the bag's topics and the chosen LiDAR / pose pair."""
+        duration = self.duration_s
+        topics = {
+            t: f"{_short_type(e['type'])}, {e['count']} messages"
+            + (f", {e['count'] / duration:.3f} Hz" if duration > 0 else "")
+            for t, e in sorted(self.topics.items())
+        }
+        out = {
+            "file": str(self.path),
+            "format": self.format,
+            "duration_s": round(duration, 3),
+            "topics": topics,
+            "lidar_topic": f"{self.lidar_topic} ({_short_type(self.lidar_type)})",
+            "lidar_frame": self.lidar_frame,
+        }
+        if self.is_packets:
+            info = self.info
+            out["metadata"] = str(self.metadata_path) if self.metadata_path else self.metadata_topic
+            out["sensor"] = f"{info.prod_line or 'Ouster'} (serial {info.serial}, firmware {info.firmware or 'unknown'})"
+            out.update(mode=info.mode, profile=info.profile, beams=info.h, columns=info.w)
+            out["sweeps"] = self.n_sweeps
+            out["column_times"] = self.clock
+        else:
+            out["clouds"] = self.n_sweeps
+        out["selected_scans"] = len(self)
+        out["pose_source"] = self.pose_source
+        out["poses"] = len(self.poses)
+        out["pose_time_us"] = f"{self.poses.t_first_us:.0f} .. {self.poses.t_last_us:.0f}"
+        out["extrinsic"] = "identity" if self.extrinsic is None else np.round(self.extrinsic, 6).tolist()
+        out["deskew"] = self.deskew
+        return out
+
+    # ------------------------------------------------------------------ streaming
+
+    def _packet_buffers(self, reader):
+        for _, _, t_ns, msg in iter_messages(reader, self.path, [self.lidar_topic]):
+            yield msg.buf, t_ns
+
+    def packet_sweeps(self, reader=None):
+        """Yield (k, packets (P, packet_size) uint8, Sweep, column_ts_us (w,) or None) for every
+        sweep k of the bag (no selection, no pose check); packets and Sweep are None for an
+        incomplete sweep, column_ts_us is None for a sweep without a valid column."""
+        if reader is None:
+            with open_bag(self.path) as reader:
+                yield from self.packet_sweeps(reader)
+            return
+        framer = PacketFramer(self.info, f"{self.path}:{self.lidar_topic}")
+        for k, (frame, packets, bag_t_ns) in enumerate(framer.sweeps(self._packet_buffers(reader))):
+            if packets is None:
+                yield k, None, None, None
+                continue
+            sweep = decode_sweep(packets, self.info, source=f"{self.path}:{self.lidar_topic} frame {frame}")
+            yield k, packets, sweep, self._column_times_us(sweep, bag_t_ns * 1e-3)
+
+    def _column_times_us(self, sweep, bag_t_us: float) -> np.ndarray | None:
+        """Each column's time in us from its packet timestamp; None without a valid column.
+
+        Columns that did not arrive take the time of their valid neighbours (as the M3ED reader
+        does). Timestamps off the bag's clock by more than a second (a sensor counting from
+        power-on) keep their spacing but are shifted so that the sweep starts at the receive
+        time of its first packet.
+        """
+        ok = sweep.column_valid
+        if not ok.any():
+            return None
+        t = sweep.timestamps_ns.astype(np.float64) * 1e-3
+        tv = t[ok]
+        if tv.min() <= 0 or abs(tv.min() - bag_t_us) > CLOCK_TOLERANCE_US:
+            if np.ptp(tv) == 0:  # no usable sensor time at all: spread the nominal period
+                period_us = 1e6 / max(self.info.frequency_hz, 1)
+                tv = np.nonzero(ok)[0] * (period_us / self.info.w)
+            tv = tv - tv.min() + bag_t_us
+            self.clock = "bag receive time (packet timestamps are on another clock)"
+        if ok.all():
+            return tv
+        cols = np.arange(self.info.w)
+        return np.interp(cols, cols[ok], tv)
+
+    def __iter__(self):
+        self.skipped = {}
+        with open_bag(self.path) as reader:
+            if self.is_packets:
+                yield from self._packet_scans(reader)
+            else:
+                yield from self._cloud_scans(reader)
+
+    def _packet_scans(self, reader):
+        direction, offset = xyz_lut(self.info)
+        sweeps = self.packet_sweeps(reader)
+        for k, _, sweep, column_ts_us in sweeps:
+            if self._past_stop(k):
+                break
+            if not self._selected(k):
+                continue
+            if sweep is None:
+                self._skip("incomplete_sweep")
+                continue
+            if column_ts_us is None:
+                self._skip("no_valid_columns")
+                continue
+            scan = self._posed_scan(k, sweep.xyz, np.where(sweep.valid, sweep.range_mm * 0.001, 0.0), sweep.valid,
+                                    column_ts_us, direction, offset, {"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity})  # fmt: skip
+            if scan is not None:
+                yield scan
+
+    def _cloud_scans(self, reader):
+        k = -1
+        for _, _, _, msg in iter_messages(reader, self.path, [self.lidar_topic]):
+            k += 1
+            if self._past_stop(k):
+                break
+            if not self._selected(k):
+                continue
+            cloud = parse_cloud(msg, f"{self.path}:{self.lidar_topic} message {k}")
+            if not cloud.valid.any():
+                self._skip("empty_cloud")
+                continue
+            range_m = np.where(cloud.valid, np.linalg.norm(cloud.xyz, axis=-1), 0.0)
+            extra = {"frame_id": cloud.frame_id, "time_field": cloud.time_field, "organised": cloud.organised}
+            scan = self._posed_scan(k, cloud.xyz, range_m, cloud.valid, cloud.column_ts_us, None, None, extra)
+            if scan is not None:
+                yield scan
+
+    def _posed_scan(self, k, xyz, range_m, valid, column_ts_us, direction, offset, extra) -> Scan | None:
+        """A Scan with per-column poses, or None (counted) when its time leaves the pose table."""
+        ts_start_us = int(math.floor(float(column_ts_us.min())))
+        ts_end_us = int(math.ceil(float(column_ts_us.max())))
+        if self.deskew:
+            t0, t1 = float(column_ts_us.min()), float(column_ts_us.max())
+        else:
+            t0 = t1 = float(ts_end_us)
+        if not self.poses.covers(t0, t1):
+            self._skip("outside_pose_table")
+            return None
+        if self.deskew:
+            column_poses = self.poses.interpolate(column_ts_us)
+        else:
+            column_poses = np.repeat(self.poses.interpolate([t1]), len(column_ts_us), axis=0)
+        return Scan(
+            index=int(k),
+            ts_start_us=ts_start_us,
+            ts_end_us=ts_end_us,
+            xyz=xyz,
+            range_m=range_m,
+            valid=valid,
+            column_ts_us=np.asarray(column_ts_us, dtype=np.float64),
+            column_poses=column_poses,
+            lut_direction=direction,
+            lut_offset=offset,
+            extra=extra,
+        )
+
+    def _skip(self, reason: str) -> None:
+        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+
+
+def convert_bag(bag_path, out_prefix, quiet: bool = True, **options) -> dict:
+    """Write an Ouster packet bag as `<out_prefix>_data.h5` + `<out_prefix>_pose_gt.h5` (M3ED layout).
+
+    Every complete sweep is written (packets without M3ED's trailing byte, which the writer
+    adds), with ts_start / ts_end = the floor / ceiling of its first / last column time in us,
+    the same column times RosbagDataset uses. The pose file holds the bag's pose table (its
+    own stamps) re-expressed in the frame L0 of the sensor at the first sweep's start
+    (clamped into the pose table): Ln_T_L0 = inv(T_world_L0^-1 @ T_world_sensor), so that
+    the M3ED reader's world is L0 and T_world_sensor(bag) = T_world_L0 @ T_L0_sensor(file).
+    `options` are RosbagDataset's keywords. Returns a summary dict.
+    """
+    from ..progress import progress
+    from .m3ed import M3EDWriter, write_pose_file
+
+    ds = RosbagDataset(bag_path, **options)
+    if not ds.is_packets:
+        raise InputError(
+            f"{ds.path}: {ds.lidar_topic} is sensor_msgs/PointCloud2; only Ouster packet bags convert to M3ED "
+            f"(M3ED stores raw packets); run the bag directly instead"
+        )
+    info = ds.info
+    framer = PacketFramer(info, f"{ds.path}:{ds.lidar_topic}")
+    packets_per_sweep = len(framer.expected_mids)
+    total = ds.n_sweeps
+    first_start_us = None
+    n_written = incomplete = 0
+    with M3EDWriter(out_prefix, ds.metadata_text, info.packet_size, packets_per_sweep) as writer:
+        bar = progress(ds.packet_sweeps(), total=total, desc="convert", quiet=quiet, unit="sweep")
+        try:
+            for _, packets, _, column_ts_us in bar:
+                if packets is None:
+                    incomplete += 1
+                    continue
+                if column_ts_us is None:  # no valid column: M3ED keeps such sweeps, times from none
+                    t0 = t1 = first_start_us or 0
+                else:
+                    t0 = int(math.floor(float(column_ts_us.min())))
+                    t1 = int(math.ceil(float(column_ts_us.max())))
+                if first_start_us is None and column_ts_us is not None:
+                    first_start_us = t0
+                writer.write_sweep(packets, t0, t1)
+                n_written += 1
+        finally:
+            bar.close()
+    data_path = writer.data_path
+    if n_written == 0:
+        data_path.unlink(missing_ok=True)
+        raise InputError(f"{ds.path}: {ds.lidar_topic} holds no complete sweep to convert")
+    poses = ds.poses
+    t_ref = min(max(float(first_start_us or poses.t_first_us), poses.t_first_us), poses.t_last_us)
+    T_world_L0 = poses.interpolate([t_ref])[0]
+    T_L0_sensor = invert_rigid(T_world_L0)[None] @ poses.T
+    pose_path = write_pose_file(f"{out_prefix}_pose_gt.h5", poses.ts_us, invert_rigid(T_L0_sensor))
+    return {
+        "data": str(data_path),
+        "poses": str(pose_path),
+        "sweeps": n_written,
+        "incomplete_sweeps": incomplete,
+        "pose_count": len(poses),
+        "pose_source": ds.pose_source,
+        "T_world_L0": T_world_L0,
+    }
+

@@ -1,0 +1,194 @@
+"""Opening ROS 1 / ROS 2 bags with rosbags' AnyReader and streaming their messages safely.
+
+Registers the Ouster packet types bags often lack, and turns every rosbags failure into InputError.
+"""
+from __future__ import annotations
+
+import sqlite3
+import struct
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .poses import quaternion_to_matrix
+
+PACKET_MSGDEF = "uint8[] buf\n"
+PACKET_TYPES = ("ouster_ros/msg/PacketMsg", "ouster_sensor_msgs/msg/PacketMsg")
+STRING_TYPE = "std_msgs/msg/String"
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
+POSE_COV_STAMPED_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+POSE_TYPES = (ODOMETRY_TYPE, POSE_STAMPED_TYPE, POSE_COV_STAMPED_TYPE)
+
+
+def _rosbags_errors() -> tuple[type[BaseException], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as ReaderError1
+    from rosbags.rosbag2 import ReaderError as ReaderError2
+    from rosbags.serde import SerdeError
+    from rosbags.typesys import TypesysError
+
+    # Truncated or corrupt files surface as low-level errors deep inside rosbags' parsers.
+    return (
+        AnyReaderError,
+        ReaderError1,
+        ReaderError2,
+        SerdeError,
+        TypesysError,
+        sqlite3.Error,
+        struct.error,
+        EOFError,
+        OSError,
+        KeyError,
+        IndexError,
+        AssertionError,
+        UnicodeDecodeError,
+    )
+
+
+def bag_paths(path: Path) -> Path:
+    """The path AnyReader opens: a ROS 1 file or a ROS 2 folder (a lone .mcap/.db3 -> its folder)."""
+    path = Path(path)
+    if path.is_file() and path.suffix in {".mcap", ".db3"}:
+        if (path.parent / "metadata.yaml").exists():
+            return path.parent
+        raise InputError(
+            f"{path}: a ROS 2 bag is read as its folder with metadata.yaml; none found beside this file"
+        )
+    return path
+
+
+def default_typestore():
+    """ROS 2 Humble types plus the Ouster packet messages, for bags that carry no definitions."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    register_packet_types(store)
+    return store
+
+
+def register_packet_types(store) -> None:
+    """Add the Ouster PacketMsg types (`uint8[] buf`) to `store` where it does not know them."""
+    from rosbags.typesys import get_types_from_msg
+
+    for name in PACKET_TYPES:
+        if name not in store.FIELDDEFS:
+            store.register(get_types_from_msg(PACKET_MSGDEF, name))
+
+
+@contextmanager
+def open_bag(path: Path):
+    """An open AnyReader on `path`; every rosbags failure becomes an InputError naming the file."""
+    from rosbags.highlevel import AnyReader
+
+    errors = _rosbags_errors()
+    target = bag_paths(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            reader = AnyReader([target], default_typestore=default_typestore())
+            reader.open()
+    except InputError:
+        raise
+    except errors as exc:
+        raise InputError(f"{path}: not a readable ROS bag ({_short(exc)})") from exc
+    try:
+        _register_missing(reader)
+        yield reader
+    finally:
+        try:
+            reader.close()
+        except errors:
+            pass
+
+
+def _register_missing(reader) -> None:
+    """Types used by a connection but absent from the reader's store (rosbags only reads the
+    definitions of ROS 2 bags when the first connection has one): take them from our defaults."""
+    store = reader.typestore
+    register_packet_types(store)
+    defaults = None
+    for conn in reader.connections:
+        if conn.msgtype not in store.FIELDDEFS:
+            defaults = defaults or default_typestore()
+            if conn.msgtype in defaults.FIELDDEFS:
+                wanted = {conn.msgtype: defaults.FIELDDEFS[conn.msgtype]}
+                # Register the nested types too, so that the message can be deserialised.
+                stack = [conn.msgtype]
+                while stack:
+                    for _, desc in defaults.FIELDDEFS[stack.pop()][1]:
+                        for sub in _nested_names(desc):
+                            if sub not in wanted and sub not in store.FIELDDEFS:
+                                wanted[sub] = defaults.FIELDDEFS[sub]
+                                stack.append(sub)
+                store.register(wanted)
+
+
+def _nested_names(desc) -> list[str]:
+    kind, arg = desc
+    if getattr(kind, "name", "") == "NAME":
+        return [arg]
+    if getattr(kind, "name", "") in ("SEQUENCE", "ARRAY"):
+        return _nested_names(arg[0])
+    return []
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def iter_messages(reader, path: Path, topics: list[str]):
+    """Yield (topic, msgtype, bag time ns, deserialised message) of `topics` in bag time order."""
+    errors = _rosbags_errors()
+    conns = [c for c in reader.connections if c.topic in topics]
+    if not conns:
+        return
+    gen = reader.messages(connections=conns)
+    while True:
+        try:
+            item = next(gen)
+        except StopIteration:
+            return
+        except errors as exc:
+            raise InputError(f"{path}: bag is truncated or corrupt while reading {', '.join(topics)} ({_short(exc)})") from exc
+        conn, t_ns, raw = item
+        try:
+            msg = reader.deserialize(raw, conn.msgtype)
+        except errors as exc:
+            raise InputError(
+                f"{path}: cannot decode a {conn.msgtype} message on {conn.topic} ({_short(exc)})"
+            ) from exc
+        yield conn.topic, conn.msgtype, t_ns, msg
+
+
+def topic_table(reader) -> dict[str, dict]:
+    """topic -> {type, count} from the bag's index (no message is read)."""
+    table: dict[str, dict] = {}
+    for conn in reader.connections:
+        entry = table.setdefault(conn.topic, {"type": conn.msgtype, "count": 0})
+        entry["count"] += int(conn.msgcount)
+        if entry["type"] != conn.msgtype:
+            entry["type"] = f"{entry['type']}|{conn.msgtype}"
+    return table
+
+
+def stamp_us(stamp) -> float:
+    """A ROS time (sec, nanosec) in microseconds."""
+    return stamp.sec * 1e6 + stamp.nanosec * 1e-3
+
+
+def pose_matrix(position, orientation) -> np.ndarray:
+    """4x4 rigid transform from a ROS position / translation and an (x, y, z, w) quaternion."""
+    q = np.array([orientation.w, orientation.x, orientation.y, orientation.z], dtype=np.float64)
+    norm = np.linalg.norm(q)
+    T = np.eye(4)
+    # A zero quaternion is no rotation at all: NaN makes PoseTable reject it by index.
+    T[:3, :3] = quaternion_to_matrix(q / norm) if norm > 0 else np.nan
+    T[:3, 3] = (position.x, position.y, position.z)
+    return T
