@@ -2,6 +2,7 @@
 
 Packets come from ouster-sdk's own encoder (frame_to_packets) and are read back by its FrameBatcher.
 """
+import dataclasses
 import json
 import warnings
 
@@ -371,6 +372,9 @@ def test_xyz_lut_is_unit_directions_cached_and_matches_ouster_sdk():
     info, si = ous.parse_metadata(text), core.SensorInfo(text)
     direction, offset = ous.xyz_lut(info)
     assert ous.xyz_lut(info)[0] is direction
+    # a modified copy must not inherit the original's cached table
+    turned = dataclasses.replace(info, beam_azimuth_angles=info.beam_azimuth_angles + 1.0)
+    assert not np.allclose(ous.xyz_lut(turned)[0], direction)
     np.testing.assert_allclose(np.linalg.norm(direction, axis=-1), 1.0, rtol=0, atol=1e-12)
     range_mm = np.random.default_rng(2).integers(0, 300_000, (info.h, info.w)).astype(np.uint32)
     ours = range_mm[..., None] * 1e-3 * direction + offset

@@ -45,6 +45,7 @@ OS1_SHIFT_PATTERN_1024 = (18, 12, 6, 0)
 # Nominal OS1 4-beam azimuth stagger (degrees) used by make_metadata.
 OS1_AZIMUTH_PATTERN_DEG = (3.164, 1.055, -1.055, -3.164)
 OS1_ALTITUDE_HALF_SPREAD_DEG = 16.611
+OS1_IMU_TO_SENSOR = [1, 0, 0, 6.253, 0, 1, 0, -11.775, 0, 0, 1, 7.645, 0, 0, 0, 1]
 LEGACY_ENCODER_TICKS = 90112  # encoder counts per revolution in LEGACY column headers
 LEGACY_RANGE_MASK = (1 << 20) - 1
 RNG19_RANGE_MASK = (1 << 19) - 1
@@ -80,7 +81,8 @@ class SensorInfo:
     firmware: str = ""
     init_id: int = 0
     raw: dict = field(default_factory=dict, repr=False)
-    _cache: dict = field(default_factory=dict, repr=False)
+    # init=False: dataclasses.replace() gives the copy a fresh cache, never the original's LUT
+    _cache: dict = field(default_factory=dict, repr=False, init=False)
 
     @property
     def packets_per_frame(self) -> int:
@@ -373,7 +375,7 @@ def make_metadata(
               "prod_pn": "840-102144-D", "status": "RUNNING"}  # fmt: skip
     if shape == "flat":
         flat.update(common, udp_port_lidar=7502, udp_port_imu=7503, json_calibration_version=4,
-                    imu_to_sensor_transform=[1, 0, 0, 6.253, 0, 1, 0, -11.775, 0, 0, 1, 7.645, 0, 0, 0, 1])  # fmt: skip
+                    imu_to_sensor_transform=OS1_IMU_TO_SENSOR)  # fmt: skip
         return json.dumps(flat, indent=2)
     fmt = dict(flat["data_format"], fps=frequency_hz)
     doc = {
@@ -386,7 +388,7 @@ def make_metadata(
         # ouster-sdk rejects nested metadata without calibration_status (it may be empty).
         "calibration_status": {},
         "config_params": {"lidar_mode": mode, "udp_profile_lidar": profile, "udp_port_lidar": 7502, "udp_port_imu": 7503},
-        "imu_intrinsics": {"imu_to_sensor_transform": [1, 0, 0, 6.253, 0, 1, 0, -11.775, 0, 0, 1, 7.645, 0, 0, 0, 1]},
+        "imu_intrinsics": {"imu_to_sensor_transform": OS1_IMU_TO_SENSOR},
         "lidar_data_format": fmt,
         "lidar_intrinsics": {"lidar_to_sensor_transform": flat["lidar_to_sensor_transform"]},
         "sensor_info": dict(common, build_rev=info.firmware, initialization_id=info.init_id,
