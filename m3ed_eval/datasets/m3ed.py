@@ -46,7 +46,7 @@ def _open_h5(path: Path, what: str) -> h5py.File:
 def _dataset(f: h5py.File, name: str, path: Path) -> h5py.Dataset:
     obj = f.get(name)
     if not isinstance(obj, h5py.Dataset):
-        raise InputError(f"{path}: no dataset {name} (expected M3ED layout, see DESIGN.md section 2)")
+        raise InputError(f"{path}: no dataset /{name} (expected an M3ED {'pose' if '/' not in name else 'data'} file)")
     return obj
 
 
