@@ -100,6 +100,9 @@ def synth(ctx, out_prefix, scans, mode, beams, profile, seed, scene, speed, meta
 # --- run / batch commands (pipeline): insert below this line ---
 
 
+# --- batch / plot commands (batch, plots): insert below this line ---
+
+
 # --- convert command (rosbag): insert below this line ---
 
 
