@@ -98,6 +98,62 @@ def synth(ctx, out_prefix, scans, mode, beams, profile, seed, scene, speed, meta
 
 
 # --- run / batch commands (pipeline): insert below this line ---
+def run_options(func):
+    """The options of `run`, shared with anything that forwards them (values checked in pipeline)."""
+    from .pipeline import RunConfig
+
+    d = RunConfig()
+    options = [
+        click.option("--noise", default=",".join(d.noise), show_default=True, help="Comma list of none, gaussian, impulse."),
+        click.option("--seed", type=int, default=d.seed, show_default=True, help="Seeds the ray samples and the noise."),
+        click.option("--resolution", type=float, default=d.resolution, show_default=True, help="Voxel size, m."),
+        click.option("--max-range", type=float, default=d.max_range, show_default=True, help="Sensor model range, m."),
+        click.option("--min-range", type=float, default=d.min_range, show_default=True, help="Returns at or below it are dropped, m."),
+        click.option("--rays", type=int, default=d.rays, show_default=True, help="Sampled rays per scan (K)."),
+        click.option("--bins", type=int, default=d.bins, show_default=True, help="Bins of the improvement function on [0, beta]."),
+        click.option("--beta", type=float, default=d.beta, show_default=True, help="Gains are clipped to [0, beta]."),
+        click.option("--gain-unit", default=d.gain_unit, show_default=True, help="bits-per-ray or bits-per-voxel."),
+        click.option("--learners", default=",".join(d.learners), show_default=True,
+                     help="Comma list of baseline, apg, ogd, hindsight (hindsight is always added with apg)."),
+        click.option("--horizon", type=int, default=d.horizon, show_default=True, help="Planning horizon in scans (Δt)."),
+        click.option("--ogd-lr", type=float, default=d.ogd_lr, show_default=True, help="Constant rate of ogd."),
+        click.option("--gaussian-frac", type=float, default=d.gaussian_frac, show_default=True, help="Gaussian sigma / range."),
+        click.option("--impulse-prob", type=float, default=d.impulse_prob, show_default=True, help="Share of returns replaced."),
+        click.option("--impulse-low", type=float, default=d.impulse_low, help="Impulse factor range low end [default: 1/3]."),
+        click.option("--impulse-high", type=float, default=d.impulse_high, help="Impulse factor range high end [default: 5/3]."),
+        click.option("--deskew/--no-deskew", default=d.deskew, show_default=True, help="A pose per column, or one at ts_end."),
+        click.option("--no-return-free", is_flag=True, default=False, help="No-return beams free space up to --max-range."),
+        click.option("--start", type=int, default=d.start, show_default=True, help="First scan index."),
+        click.option("--stop", type=int, default=None, help="Scan index to stop before (default: the end)."),
+        click.option("--step", type=int, default=d.step, show_default=True, help="Use every step-th scan."),
+        click.option("--poses", type=click.Path(path_type=str), default=None, help="Pose file (default: <seq>_pose_gt.h5 beside DATA)."),
+        click.option("--lidar-topic", default=None, help="Bags: the Ouster topic."),
+        click.option("--pose-topic", default=None, help="Bags: the pose topic."),
+        click.option("--world-frame", default=None, help="Bags: the TF world frame."),
+        click.option("--extrinsic", type=click.Path(path_type=str), default=None, help="Bags: sensor extrinsic file."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+@cli.command()
+@click.argument("data", type=click.Path(path_type=str))
+@click.option("--out", "out_dir", type=click.Path(path_type=str), default=None, help="Output folder (default: out/<dataset name>).")
+@run_options
+@click.pass_context
+def run(ctx, data: str, out_dir: str | None, **options) -> None:
+    """Evaluate DATA: steps.csv, summary.csv, timing.csv, config.json and the paper-style table."""
+    from .pipeline import RunConfig, run_evaluation
+    from .report import format_table
+
+    rows = run_evaluation(data, RunConfig(**options), out_dir, quiet=ctx.obj["quiet"])
+    cfg = rows.config
+    click.echo(format_table(rows, cfg.noise, cfg.gain_unit, metric="mae"))
+    click.echo("")
+    click.echo(format_table(rows, cfg.noise, cfg.gain_unit, metric="mae_view"))
+    click.echo(f"\nwrote {rows.out_dir}/steps.csv, summary.csv, timing.csv, config.json")
+
 
 
 # --- batch / plot commands (batch, plots): insert below this line ---

@@ -147,29 +147,41 @@ def input_file_record(path: str | Path, metadata_text=None) -> dict:
     return {"path": str(p), "size_bytes": int(size), "metadata_sha256": sha256_text(metadata_text)}
 
 
-def format_table(summary_rows, noises, unit: str = "", title_extra: str = "") -> str:
-    """The paper-style table: a row per learner, a column per noise type, mean error per ray,
-    then the reduction of Ours (apg) against Baseline in percent."""
+TABLE_METRICS = {
+    "mae": "Mean estimation error per ray",
+    "mae_view": "Mean estimation error per view (|sum of estimates - sum of realized| over the K rays)",
+}
+
+
+def format_table(summary_rows, noises, unit: str = "", metric: str = "mae") -> str:
+    """The paper-style table: a row per learner, a column per noise type, the mean error
+    (`metric`: mae or mae_view), then the reduction of Ours (apg) against Baseline in percent."""
     by_key = {(r["noise"], r["learner"]): r for r in summary_rows}
     learners = []
     for r in summary_rows:
         if r["learner"] not in learners:
             learners.append(r["learner"])
     names = [DISPLAY_NAMES.get(name, name) for name in learners]
-    label_w = max([len("Reduction, Ours vs Baseline (%)")] + [len(n) for n in names])
+    reduction_label = "Reduction, Ours vs Baseline (%)"
+    label_w = max([len(reduction_label)] + [len(n) for n in names])
     col_w = max(10, max(len(n) for n in noises) + 2)
 
     def cell(value, spec):
         return (format(value, spec) if value is not None and not _isnan(value) else "-").rjust(col_w)
 
-    lines = [f"Mean estimation error per ray{(' (' + unit + ')') if unit else ''}{title_extra}"]
+    def value(noise, name):
+        return by_key.get((noise, name), {}).get(metric)
+
+    lines = [f"{TABLE_METRICS[metric]}{(', ' + unit) if unit else ''}"]
     lines.append(" " * label_w + "".join(n.rjust(col_w) for n in noises))
     for name, label in zip(learners, names):
-        vals = [by_key.get((n, name), {}).get("mae") for n in noises]
-        lines.append(label.ljust(label_w) + "".join(cell(v, ".4f") for v in vals))
+        lines.append(label.ljust(label_w) + "".join(cell(value(n, name), ".4f") for n in noises))
     if "apg" in learners and "baseline" in learners:
-        vals = [by_key.get((n, "apg"), {}).get("reduction_pct") for n in noises]
-        lines.append("Reduction, Ours vs Baseline (%)".ljust(label_w) + "".join(cell(v, ".1f") for v in vals))
+        red = []
+        for n in noises:
+            ours, base = value(n, "apg"), value(n, "baseline")
+            red.append(100.0 * (1.0 - ours / base) if (ours is not None and base) else None)
+        lines.append(reduction_label.ljust(label_w) + "".join(cell(v, ".1f") for v in red))
     return "\n".join(lines)
 
 

@@ -1,0 +1,471 @@
+"""One evaluation run: stream scans -> predict gains -> noise -> integrate -> realized gains -> score.
+
+`run_evaluation` makes one pass per noise type with a fresh map and writes the run's outputs.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError, RunFailed
+from .learners import LEARNERS, ONLINE_LEARNERS, HindsightLearner, check_learner_params, make_learner
+from .noise import NOISE_KINDS, NOISE_STREAM, RAY_SAMPLE_STREAM, apply_noise, check_noise_params, scan_rng
+from .progress import progress
+from .report import (
+    SUMMARY_BASE_COLUMNS,
+    TIMING_COLUMNS,
+    CsvRowWriter,
+    check_writable,
+    input_file_record,
+    steps_columns,
+    write_csv_atomic,
+    write_json_atomic,
+)
+
+GAIN_UNITS = ("bits-per-ray", "bits-per-voxel")
+CLIPPED_WARN_SHARE = 0.5
+
+# Run parameters repeated on every summary row, as (summary column, RunConfig field).
+SUMMARY_PARAM_COLUMNS = (
+    ("seed", "seed"), ("resolution", "resolution"), ("max_range", "max_range"), ("min_range", "min_range"),
+    ("rays_per_scan", "rays"), ("bins", "bins"), ("beta", "beta"), ("gain_unit", "gain_unit"),
+    ("horizon", "horizon"), ("ogd_lr", "ogd_lr"), ("gaussian_frac", "gaussian_frac"),
+    ("impulse_prob", "impulse_prob"), ("impulse_low", "impulse_low"), ("impulse_high", "impulse_high"),
+    ("deskew", "deskew"), ("no_return_free", "no_return_free"),
+    ("scan_start", "start"), ("scan_stop", "stop"), ("scan_step", "step"),
+)
+SUMMARY_COLUMNS = SUMMARY_BASE_COLUMNS + tuple(c for c, _ in SUMMARY_PARAM_COLUMNS)
+
+
+def _names(value, what: str, allowed) -> tuple[str, ...]:
+    items = [value] if isinstance(value, str) else list(value)
+    out: list[str] = []
+    for item in items:
+        for name in str(item).split(","):
+            name = name.strip()
+            if not name:
+                continue
+            if name not in allowed:
+                raise InputError(f"{what} {name}: unknown name, expected any of {', '.join(allowed)}")
+            if name not in out:
+                out.append(name)
+    if not out:
+        raise InputError(f"{what}: expected at least one of {', '.join(allowed)}")
+    return tuple(out)
+
+
+@dataclass
+class RunConfig:
+    """Every parameter of one run; `validated()` returns a checked, normalised copy."""
+
+    noise: tuple = NOISE_KINDS
+    seed: int = 0
+    resolution: float = 0.2
+    max_range: float = 50.0
+    min_range: float = 0.0
+    rays: int = 1024
+    bins: int = 100
+    beta: float = 1.0
+    gain_unit: str = "bits-per-ray"
+    learners: tuple = ("baseline", "apg", "ogd")
+    horizon: int = 1
+    ogd_lr: float = 0.1
+    gaussian_frac: float = 0.125
+    impulse_prob: float = 0.5
+    impulse_low: float = 1.0 / 3.0
+    impulse_high: float = 5.0 / 3.0
+    deskew: bool = True
+    no_return_free: bool = False
+    start: int = 0
+    stop: int | None = None
+    step: int = 1
+    poses: str | None = None
+    lidar_topic: str | None = None
+    pose_topic: str | None = None
+    world_frame: str | None = None
+    extrinsic: str | None = None
+
+    def validated(self) -> "RunConfig":
+        """A copy with names normalised; InputError naming the option for any bad value."""
+        noise = _names(self.noise, "--noise", NOISE_KINDS)
+        learners = _names(self.learners, "--learners", LEARNERS)
+        if int(self.rays) != self.rays or self.rays < 1:
+            raise InputError(f"--rays {self.rays}: expected an integer >= 1")
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise InputError(f"--resolution {self.resolution}: expected a voxel size > 0 in metres")
+        if not (np.isfinite(self.max_range) and self.max_range > 0):
+            raise InputError(f"--max-range {self.max_range}: expected a range > 0 in metres")
+        if not (np.isfinite(self.min_range) and 0 <= self.min_range < self.max_range):
+            raise InputError(f"--min-range {self.min_range}: expected 0 <= min range < --max-range {self.max_range}")
+        if self.gain_unit not in GAIN_UNITS:
+            raise InputError(f"--gain-unit {self.gain_unit}: expected one of {', '.join(GAIN_UNITS)}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise InputError(f"--seed {self.seed}: expected an integer >= 0")
+        if self.start < 0:
+            raise InputError(f"--start {self.start}: expected a scan index >= 0")
+        if self.stop is not None and self.stop <= self.start:
+            raise InputError(f"--stop {self.stop}: expected a scan index > --start {self.start}")
+        if self.step < 1:
+            raise InputError(f"--step {self.step}: expected an integer >= 1")
+        check_learner_params(self.bins, self.beta, self.horizon, self.ogd_lr)
+        check_noise_params(self.gaussian_frac, self.impulse_prob, self.impulse_low, self.impulse_high)
+        return dataclasses.replace(
+            self, noise=noise, learners=learners, rays=int(self.rays), bins=int(self.bins),
+            horizon=int(self.horizon), seed=int(self.seed),
+        )
+
+    @property
+    def online_learners(self) -> tuple[str, ...]:
+        """The learners scored scan by scan; baseline always, since reductions are relative to it."""
+        chosen = [n for n in self.learners if n in ONLINE_LEARNERS]
+        return tuple(["baseline"] + [n for n in chosen if n != "baseline"])
+
+    @property
+    def with_hindsight(self) -> bool:
+        """ℓ* is needed for apg's regret or when hindsight is asked for."""
+        return "hindsight" in self.learners or "apg" in self.learners
+
+    def dataset_options(self) -> dict:
+        return dict(
+            pose_path=self.poses, deskew=self.deskew, start=self.start, stop=self.stop, step=self.step,
+            lidar_topic=self.lidar_topic, pose_topic=self.pose_topic, world_frame=self.world_frame,
+            extrinsic=self.extrinsic,
+        )
+
+
+@dataclass
+class SampledRays:
+    """K rays of one scan in the world frame: origin at each ray's own column pose."""
+
+    origins: np.ndarray  # (K, 3)
+    dirs: np.ndarray  # (K, 3) unit
+
+
+def sample_rays(scan, k: int, seed: int) -> SampledRays | None:
+    """K of the scan's beams, uniform without replacement (with, when fewer exist); None if none."""
+    dirs = scan.directions_sensor()
+    h, w = dirs.shape[:2]
+    candidates = np.flatnonzero(np.any(dirs != 0, axis=-1).ravel())
+    if candidates.size == 0:
+        return None
+    rng = scan_rng(seed, scan.index, RAY_SAMPLE_STREAM)
+    flat = candidates[rng.choice(candidates.size, size=k, replace=candidates.size < k)]
+    rows, cols = np.divmod(flat, w)
+    T = scan.column_poses[cols]
+    d = np.einsum("kij,kj->ki", T[:, :3, :3], dirs[rows, cols])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return SampledRays(origins=np.ascontiguousarray(T[:, :3, 3]), dirs=np.ascontiguousarray(d))
+
+
+def _no_return_rays(scan):
+    """World origins and unit directions of pixels with a known beam but no return."""
+    dirs = scan.directions_sensor()
+    mask = (scan.range_m == 0) & np.any(dirs != 0, axis=-1)
+    column_valid = scan.extra.get("column_valid") if scan.extra else None
+    if column_valid is not None:
+        mask &= np.asarray(column_valid, dtype=bool)[None, :]
+    rows, cols = np.nonzero(mask)
+    T = scan.column_poses[cols]
+    return T[:, :3, 3].copy(), np.einsum("nij,nj->ni", T[:, :3, :3], dirs[rows, cols])
+
+
+@dataclass
+class _LearnerTally:
+    loss_sum: float = 0.0
+    view_error_sum: float = 0.0
+
+
+@dataclass
+class _PassTally:
+    """Running sums of one noise pass, enough to write its summary rows at any moment."""
+
+    noise: str
+    learners: tuple
+    steps: int = 0
+    rays: int = 0
+    expected_count: int = 0
+    clipped_count: int = 0
+    skipped_no_beams: int = 0
+    per_learner: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.per_learner = {name: _LearnerTally() for name in self.learners}
+
+
+class _Pass:
+    """One noise type over the whole sequence with a fresh map and fresh learners."""
+
+    def __init__(self, config: RunConfig, noise: str, steps_writer: CsvRowWriter, timing_writer: CsvRowWriter):
+        from .mapping import OccupancyMap
+
+        self.cfg = config
+        self.noise = noise
+        self.map = OccupancyMap(
+            resolution=config.resolution, max_range=config.max_range, min_range=config.min_range,
+            no_return_free=config.no_return_free,
+        )
+        names = config.online_learners
+        self.learners = {
+            n: make_learner(n, bins=config.bins, beta=config.beta, horizon=config.horizon, ogd_lr=config.ogd_lr)
+            for n in names
+        }
+        self.hindsight = HindsightLearner(config.bins, config.beta, config.horizon) if config.with_hindsight else None
+        self.tally = _PassTally(noise, names)
+        self.steps_writer = steps_writer
+        self.timing_writer = timing_writer
+
+    def _to_unit(self, gain, counts):
+        if self.cfg.gain_unit == "bits-per-voxel":
+            return np.divide(gain, counts, out=np.zeros_like(gain, dtype=np.float64), where=counts > 0)
+        return np.asarray(gain, dtype=np.float64)
+
+    def _noisy(self, scan):
+        if self.noise == "none":
+            return scan
+        c = self.cfg
+        ranges = apply_noise(
+            scan.range_m, self.noise, scan_rng(c.seed, scan.index, NOISE_STREAM),
+            gaussian_frac=c.gaussian_frac, impulse_prob=c.impulse_prob,
+            impulse_low=c.impulse_low, impulse_high=c.impulse_high,
+        )
+        return scan.with_ranges(ranges)
+
+    def _integrate(self, scan):
+        kwargs = {}
+        if self.cfg.no_return_free:
+            origins, dirs = _no_return_rays(scan)
+            kwargs = dict(no_return_dirs=dirs, no_return_origins=origins)
+        self.map.integrate(scan.origins_world(), scan.points_world(), **kwargs)
+        return scan.n_points
+
+    def window(self, scans) -> None:
+        """Scans t..t+Δt-1: all predicted from the map before t, realized one by one, then updates."""
+        t0 = time.perf_counter()
+        beta = self.cfg.beta
+        planned = []
+        for s, scan in enumerate(scans):
+            rays = sample_rays(scan, self.cfg.rays, self.cfg.seed)
+            if rays is None:
+                self.tally.skipped_no_beams += 1
+                planned.append(None)
+                continue
+            probe = self.map.probe_rays(rays.origins, rays.dirs)
+            r_raw = self._to_unit(probe.expected_gain, probe.voxel_counts)
+            r = np.clip(r_raw, 0.0, beta)
+            estimates = {n: l.predict(r, s) for n, l in self.learners.items()}
+            planned.append((rays, probe, r_raw, r, estimates))
+        updates = []
+        for s, (scan, plan) in enumerate(zip(scans, planned)):
+            noisy = self._noisy(scan)
+            if plan is None:
+                self._integrate(noisy)
+                continue
+            rays, probe, r_raw, r, estimates = plan
+            if s > 0:  # realized gain is what this scan removes: measure from the map just before it
+                probe = self.map.probe_rays(rays.origins, rays.dirs)
+            n_points = self._integrate(noisy)
+            r_star_raw = self._to_unit(probe.realized_gain(self.map), probe.voxel_counts)
+            r_star = np.clip(r_star_raw, 0.0, beta)
+            self._score_and_write(scan, s, n_points, r_raw, r, r_star_raw, r_star, estimates)
+            updates.append((s, r, r_star, self.tally.steps - 1))
+            now = time.perf_counter()
+            self.timing_writer.write(dict(noise=self.noise, kind="step", step=self.tally.steps - 1,
+                                          scan_index=scan.index, seconds=now - t0))
+            t0 = now
+        for s, r, r_star, step in updates:
+            for learner in self.learners.values():
+                learner.update(r, r_star, s)
+            if self.hindsight is not None:
+                self.hindsight.update(r, r_star, s, step=step)
+
+    def _score_and_write(self, scan, s, n_points, r_raw, r, r_star_raw, r_star, estimates):
+        t = self.tally
+        t.expected_count += r_raw.size
+        t.clipped_count += int(np.count_nonzero((r_raw > self.cfg.beta) | (r_raw < 0)))
+        t.rays += r.size
+        step = t.steps
+        t.steps += 1
+        stats = self.map.stats()
+        row = dict(
+            noise=self.noise, step=step, scan_index=int(scan.index), t_us=int(scan.ts_end_us),
+            n_points=int(n_points), n_rays=int(r.size), expected_sum=float(np.sum(r_raw)),
+            realized_sum=float(np.sum(r_star)), realized_raw_sum=float(np.sum(r_star_raw)),
+            known_voxels=int(stats["known"]), map_entropy_bits=float(stats["entropy_bits"]),
+        )
+        total_star = float(np.sum(r_star))
+        for name, est in estimates.items():
+            loss = float(np.sum(np.abs(est - r_star)))
+            est_sum = float(np.sum(est))
+            t.per_learner[name].loss_sum += loss
+            t.per_learner[name].view_error_sum += abs(est_sum - total_star)
+            row[f"estimate_sum_{name}"] = est_sum
+            row[f"mae_{name}"] = loss / r.size
+        self.steps_writer.write(row)
+
+    def summary_rows(self, dataset: str, skipped_by_reader: int, complete: bool, params: dict) -> list[dict]:
+        t = self.tally
+        rows = []
+
+        def mean(total, n):
+            return total / n if n else None
+
+        base_mae = mean(t.per_learner["baseline"].loss_sum, t.rays)
+        common = dict(
+            dataset=dataset, noise=self.noise, steps=t.steps, rays=t.rays,
+            clipped_pct=100.0 * t.clipped_count / t.expected_count if t.expected_count else None,
+            skipped_scans=int(skipped_by_reader + t.skipped_no_beams), complete=complete, **params,
+        )
+
+        def reduction(mae):
+            return 100.0 * (1.0 - mae / base_mae) if (mae is not None and base_mae) else None
+
+        for name in self.cfg.learners:
+            if name == "hindsight" or name not in t.per_learner:
+                continue
+            tl = t.per_learner[name]
+            mae = mean(tl.loss_sum, t.rays)
+            reg = tl.loss_sum - self.hindsight.total_loss() if (name == "apg" and self.hindsight) else None
+            rows.append(dict(common, learner=name, mae=mae, mae_view=mean(tl.view_error_sum, t.steps),
+                             reduction_pct=reduction(mae), regret=reg))
+        if "baseline" not in self.cfg.learners:  # computed for the reduction, reported too
+            tl = t.per_learner["baseline"]
+            rows.insert(0, dict(common, learner="baseline", mae=base_mae, mae_view=mean(tl.view_error_sum, t.steps),
+                                reduction_pct=reduction(base_mae), regret=None))
+        if self.hindsight is not None:
+            l_star = self.hindsight.total_loss()
+            views = self.hindsight.view_errors()
+            mae = mean(l_star, t.rays)
+            rows.append(dict(common, learner="hindsight", mae=mae,
+                             mae_view=float(np.mean(views)) if views.size else None,
+                             reduction_pct=reduction(mae), regret=None))
+        return rows
+
+
+def _metadata_text(ds):
+    for holder, attr in ((ds, "metadata_text"), (ds.info, "raw"), (ds.info, "metadata_text"), (ds.info, "text")):
+        value = getattr(holder, attr, None)
+        if value is not None:
+            return value
+    return None
+
+
+def _config_document(config: RunConfig, ds, data_path) -> dict:
+    files = list(ds.input_files()) if hasattr(ds, "input_files") else [data_path]
+    meta = _metadata_text(ds)
+    records = [input_file_record(p, meta if i == 0 else None) for i, p in enumerate(files)]
+    info = ds.info
+    return {
+        "package": "apgame-eval",
+        "version": __version__,
+        "dataset": ds.name,
+        "data_path": str(data_path),
+        "parameters": dataclasses.asdict(config),
+        "online_learners": list(config.online_learners),
+        "input_files": records,
+        "sensor": {k: getattr(info, k, None) for k in ("w", "h", "mode", "profile")},
+        "outputs": {"steps": "steps.csv", "summary": "summary.csv", "timing": "timing.csv"},
+    }
+
+
+class SummaryRows(list):
+    """The summary rows (dicts, summary.csv order), plus where the run wrote its files."""
+
+    def __init__(self, rows, out_dir: Path, config: RunConfig):
+        super().__init__(rows)
+        self.out_dir = out_dir
+        self.config = config
+
+
+def _warn(message: str) -> None:
+    sys.stderr.write(f"apgame-eval: warning: {message}\n")
+    sys.stderr.flush()
+
+
+def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = False, warn=_warn) -> SummaryRows:
+    """Run every noise pass over `data_path`, write steps/summary/timing CSVs and config.json.
+
+    Returns the summary rows (with .out_dir and the validated .config). steps.csv and timing.csv grow row by row; summary.csv and
+    config.json are written atomically, summary.csv last, its `complete` column false for a run
+    cut short. Ctrl-C re-raises KeyboardInterrupt after writing the summary; a failure after the
+    first scan becomes RunFailed (exit 1). Bad options or inputs raise InputError before any
+    output is written.
+    """
+    from .datasets import open_dataset
+
+    config = config.validated()
+    ds = open_dataset(data_path, **config.dataset_options())
+    out = check_writable(Path(out_dir) if out_dir is not None else Path("out") / ds.name)
+    summary_path = out / "summary.csv"
+    if summary_path.exists():  # a stale summary must not vouch for the new, growing steps.csv
+        summary_path.unlink()
+    write_json_atomic(out / "config.json", _config_document(config, ds, data_path))
+    params = {col: getattr(config, attr) for col, attr in SUMMARY_PARAM_COLUMNS}
+
+    finished: list[tuple[_Pass, int]] = []
+    current: list = [None, None]  # the pass under way and its dataset
+    warned = False
+    steps_writer = CsvRowWriter(out / "steps.csv", steps_columns(config.online_learners))
+    timing_writer = CsvRowWriter(out / "timing.csv", TIMING_COLUMNS)
+
+    def write_summary(complete: bool) -> SummaryRows:
+        rows = SummaryRows([], out, config)
+        passes = list(finished)
+        if current[0] is not None:
+            passes.append((current[0], _skipped_total(current[1])))
+        for p, skipped in passes:
+            rows.extend(p.summary_rows(ds.name, skipped, complete, params))
+        write_csv_atomic(summary_path, SUMMARY_COLUMNS, rows)
+        return rows
+
+    try:
+        for i, noise in enumerate(config.noise):
+            pass_ds = ds if i == 0 else open_dataset(data_path, **config.dataset_options())
+            run_pass = _Pass(config, noise, steps_writer, timing_writer)
+            current[:] = [run_pass, pass_ds]
+            t_start = time.perf_counter()
+            window = []
+            bar = progress(pass_ds, total=len(pass_ds), desc=f"{ds.name} [{noise}]", quiet=quiet)
+            try:
+                for scan in bar:
+                    window.append(scan)
+                    if len(window) == config.horizon:
+                        run_pass.window(window)
+                        window = []
+                if window:
+                    run_pass.window(window)
+            finally:
+                bar.close()
+            seconds = time.perf_counter() - t_start
+            tally = run_pass.tally
+            timing_writer.write(dict(noise=noise, kind="pass", step=tally.steps, seconds=seconds,
+                                     scans_per_s=tally.steps / seconds if seconds > 0 else None))
+            finished.append((run_pass, _skipped_total(pass_ds)))
+            current[:] = [None, None]
+            if not warned and tally.expected_count and tally.clipped_count > CLIPPED_WARN_SHARE * tally.expected_count:
+                warned = True
+                share = 100.0 * tally.clipped_count / tally.expected_count
+                warn(f"{share:.0f}% of the expected gains fell outside [0, --beta {config.beta}] and were clipped "
+                     f"(--gain-unit {config.gain_unit}, pass '{noise}'); consider another --beta or --gain-unit")
+    except KeyboardInterrupt:
+        steps_writer.close(), timing_writer.close()
+        write_summary(False)
+        raise
+    except Exception as exc:
+        steps_writer.close(), timing_writer.close()
+        write_summary(False)
+        detail = str(exc) if isinstance(exc, (InputError, RunFailed)) else f"{type(exc).__name__}: {exc}"
+        raise RunFailed(f"{data_path}: run stopped part-way ({detail}); partial outputs in {out} "
+                        "(summary.csv complete=false)") from exc
+    steps_writer.close(), timing_writer.close()
+    return write_summary(True)
+
+
+def _skipped_total(ds) -> int:
+    skipped = getattr(ds, "skipped", None) or {}
+    return int(sum(skipped.values()))
