@@ -207,7 +207,11 @@ class M3EDDataset:
             data = f["ouster/data"]
             for i in self.indices:
                 source = f"{self.data_path}:/ouster/data[{i}]"
-                sweep = decode_sweep(data[i], info, source=source)  # one (P, B) chunk per sweep
+                try:
+                    packets = data[i]  # one (P, B) chunk per sweep
+                except OSError as exc:
+                    raise InputError(f"{source}: cannot read this sweep ({exc})") from None
+                sweep = decode_sweep(packets, info, source=source)
                 if not sweep.column_valid.any():
                     self._skip("no_valid_columns")
                     continue

@@ -8,10 +8,14 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
 from numba import njit
 
 from ..errors import InputError
+from .m3ed import M3EDWriter, write_pose_file
+from .ouster import LIDAR_MODES, PROFILES, encode_sweep, make_metadata, parse_metadata, xyz_lut
+from .poses import invert_rigid
 
 SCENE_KINDS = ("town", "flat")
 SWEEP_PERIOD_US = 100_000  # 10 Hz modes only
@@ -374,8 +378,6 @@ class SynthSpec:
 
     def sweep_times_us(self) -> tuple[np.ndarray, np.ndarray]:
         """Sweep start and end (S,) int64 us: end = the last column's time, rounded up."""
-        from .ouster import LIDAR_MODES
-
         w = LIDAR_MODES[self.mode][0]
         start = self.t0_us + SWEEP_PERIOD_US * np.arange(self.scans, dtype=np.int64)
         last_ns = start * 1000 + ((w - 1) * SWEEP_PERIOD_US * 1000) // w
@@ -407,8 +409,6 @@ def simulate_sweep(spec: SynthSpec, scene: Scene, info, index: int, lut=None):
     that instant; each beam is cast from its beam model origin (the range-0 point of the XYZ
     model) so that the decoded XYZ lies on the hit surface up to the mm quantisation.
     """
-    from .ouster import xyz_lut
-
     direction, offset = lut if lut is not None else xyz_lut(info)
     h, w = info.h, info.w
     start_us = spec.t0_us + SWEEP_PERIOD_US * index
@@ -446,10 +446,6 @@ def synthesize(
     `spec_options` are further SynthSpec fields (dropout, max_range_m, pose_rate_hz,
     pose_margin_us, t0_us). `progress` wraps the sweep loop (e.g. m3ed_eval.progress.progress).
     """
-    from .m3ed import M3EDWriter, write_pose_file
-    from .ouster import LIDAR_MODES, PROFILES, make_metadata, parse_metadata, xyz_lut
-    from .poses import invert_rigid
-
     if mode not in ("1024x10", "2048x10", "512x10"):
         raise InputError(f"--mode: expected 512x10, 1024x10 or 2048x10, got {mode!r}")
     if profile not in PROFILES:
@@ -464,15 +460,12 @@ def synthesize(
         raise InputError(f"--scene: unknown scene {scene!r}; expected one of {', '.join(SCENE_KINDS)}")
     if metadata_shape not in ("flat", "nested"):
         raise InputError(f"--metadata-shape: expected flat or nested, got {metadata_shape!r}")
-    assert mode in LIDAR_MODES
     spec = SynthSpec(scans=scans, mode=mode, beams=beams, profile=profile, seed=seed, scene=scene,
                      speed_mps=speed_mps, metadata_shape=metadata_shape, **spec_options)  # fmt: skip
     metadata_text = make_metadata(mode=mode, beams=beams, profile=profile, shape=metadata_shape)
     info = parse_metadata(metadata_text, source="synthetic metadata")
     lut = xyz_lut(info)
     the_scene = spec.build_scene()
-    from .ouster import encode_sweep
-
     start_us, end_us = spec.sweep_times_us()
     attrs = {"apgame_synth": json.dumps(spec.__dict__, sort_keys=True)}
     sweeps = range(scans) if progress is None else progress(range(scans), total=scans, desc="synth")
@@ -492,8 +485,6 @@ def synthesize(
 
 def load_spec(data_path) -> SynthSpec:
     """The SynthSpec stored in a synthetic data file (InputError for any other file)."""
-    import h5py
-
     with h5py.File(data_path, "r") as f:
         text = f.attrs.get("apgame_synth")
     if text is None:
