@@ -1,0 +1,262 @@
+"""The evaluation loop against a plain step-by-step replay, ray sampling by brute force, cut-short runs."""
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from m3ed_eval import pipeline
+from m3ed_eval.datasets import open_dataset
+from m3ed_eval.datasets.poses import quaternion_to_matrix
+from m3ed_eval.datasets.scan import Scan
+from m3ed_eval.errors import InputError, RunFailed
+from m3ed_eval.learners import make_learner
+from m3ed_eval.mapping import OccupancyMap
+from m3ed_eval.noise import NOISE_STREAM, apply_noise, scan_rng
+from m3ed_eval.pipeline import RunConfig, run_evaluation, sample_rays
+
+
+@pytest.fixture(scope="module")
+def small_sequence(tmp_path_factory):
+    from m3ed_eval.datasets.synth import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("small") / "small", scans=7, mode="512x10", beams=16, seed=3)
+
+
+def _read(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _hand_scan(index=3, h=4, w=8, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(h, w, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    d[0, :3] = 0.0  # pixels without a beam model must never be sampled
+    q = rng.normal(size=(w, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    poses = np.tile(np.eye(4), (w, 1, 1))
+    poses[:, :3, :3] = quaternion_to_matrix(q)
+    poses[:, :3, 3] = rng.normal(size=(w, 3)) * 5
+    rng_m = rng.uniform(1, 20, (h, w))
+    return Scan(index=index, ts_start_us=0, ts_end_us=100_000, xyz=rng_m[..., None] * d, range_m=rng_m,
+                valid=np.ones((h, w), bool), column_ts_us=np.linspace(0, 1e5, w), column_poses=poses,
+                lut_direction=d, lut_offset=np.zeros_like(d))
+
+
+def _candidates(scan):
+    out = []
+    h, w = scan.range_m.shape
+    for i in range(h):
+        for j in range(w):
+            dvec = scan.lut_direction[i, j]
+            if np.any(dvec != 0):
+                T = scan.column_poses[j]
+                out.append((i, j, T[:3, 3], T[:3, :3] @ dvec))
+    return out
+
+
+def _match(scan, rays):
+    cands = _candidates(scan)
+    picked = []
+    for o, d in zip(rays.origins, rays.dirs):
+        hits = [(i, j) for i, j, co, cd in cands if np.allclose(o, co, atol=1e-12) and np.allclose(d, cd, atol=1e-12)]
+        assert len(hits) == 1
+        picked.append(hits[0])
+    return picked, len(cands)
+
+
+def test_sample_rays_are_distinct_beams_at_their_own_column_pose():
+    scan = _hand_scan()
+    rays = sample_rays(scan, 10, seed=5)
+    picked, n = _match(scan, rays)
+    assert len(set(picked)) == 10 and n == 29
+    again = sample_rays(scan, 10, seed=5)
+    assert np.array_equal(again.dirs, rays.dirs) and np.array_equal(again.origins, rays.origins)
+    other = sample_rays(_hand_scan(index=4), 10, seed=5)
+    assert not np.array_equal(other.dirs, rays.dirs)
+
+
+def test_sample_rays_with_replacement_when_fewer_beams_than_rays():
+    scan = _hand_scan()
+    rays = sample_rays(scan, 100, seed=1)
+    picked, n = _match(scan, rays)
+    assert len(picked) == 100 and len(set(picked)) <= n
+    empty = _hand_scan()
+    empty.lut_direction = np.zeros_like(empty.lut_direction)
+    assert sample_rays(empty, 10, seed=1) is None
+
+
+def _replay(data, cfg):
+    """The evaluation written out plainly: rows per noise pass, and per-pass ray data."""
+    cfg = cfg.validated()
+    scans = list(open_dataset(data, **cfg.dataset_options()))
+    out = {}
+    for noise in cfg.noise:
+        m = OccupancyMap(resolution=cfg.resolution, max_range=cfg.max_range, min_range=cfg.min_range)
+        learners = {n: make_learner(n, bins=cfg.bins, beta=cfg.beta, horizon=cfg.horizon, ogd_lr=cfg.ogd_lr)
+                    for n in cfg.online_learners}
+        rows, rays_log = [], []
+        for w0 in range(0, len(scans), cfg.horizon):
+            window = scans[w0:w0 + cfg.horizon]
+            planned = []
+            for sc in window:
+                rays = sample_rays(sc, cfg.rays, cfg.seed)
+                p = m.probe_rays(rays.origins, rays.dirs)
+                e = p.expected_gain / p.voxel_counts if cfg.gain_unit == "bits-per-voxel" else p.expected_gain
+                planned.append((rays, e))
+            updates = []
+            for s, sc in enumerate(window):
+                rays, e = planned[s]
+                p = m.probe_rays(rays.origins, rays.dirs)
+                if noise != "none":
+                    sc = sc.with_ranges(apply_noise(sc.range_m, noise, scan_rng(cfg.seed, sc.index, NOISE_STREAM)))
+                m.integrate(sc.origins_world(), sc.points_world())
+                rs = p.realized_gain(m)
+                if cfg.gain_unit == "bits-per-voxel":
+                    rs = rs / p.voxel_counts
+                r, rsc = np.clip(e, 0, cfg.beta), np.clip(rs, 0, cfg.beta)
+                row = dict(scan_index=sc.index, expected_sum=e.sum(), realized_sum=rsc.sum(), realized_raw_sum=rs.sum(),
+                           known_voxels=m.stats()["known"], clipped=int(np.sum((e < 0) | (e > cfg.beta))), n=len(e))
+                for name, lrn in learners.items():
+                    est = lrn.predict(r, s)
+                    row[f"estimate_sum_{name}"] = est.sum()
+                    row[f"mae_{name}"] = np.abs(est - rsc).mean()
+                rows.append(row)
+                rays_log.append((s, r, rsc))
+                updates.append((s, r, rsc))
+            for s, r, rsc in updates:
+                for lrn in learners.values():
+                    lrn.update(r, rsc, s)
+        out[noise] = (rows, rays_log)
+    return out
+
+
+def _best_fixed_loss(rays_log, bins, beta):
+    cells = np.concatenate([s * bins + np.minimum(np.floor(r * bins / beta).astype(int), bins - 1) for s, r, _ in rays_log])
+    res = np.concatenate([rsc - r for _, r, rsc in rays_log])
+    return sum(np.abs(res[cells == c] - np.median(res[cells == c])).sum() for c in np.unique(cells))
+
+
+@pytest.mark.parametrize("horizon,unit", [(1, "bits-per-ray"), (3, "bits-per-voxel")])
+def test_rows_and_summary_match_a_plain_replay(small_sequence, tmp_path, horizon, unit):
+    data, _ = small_sequence
+    beta = 1.0 if unit == "bits-per-ray" else 0.05
+    cfg = RunConfig(noise=("none", "gaussian"), rays=48, max_range=20.0, bins=8, beta=beta, horizon=horizon, gain_unit=unit)
+    rows = run_evaluation(data, cfg, tmp_path / "out", quiet=True, warn=lambda m: None)
+    steps = _read(tmp_path / "out" / "steps.csv")
+    summary = _read(tmp_path / "out" / "summary.csv")
+    ref = _replay(data, cfg)
+    for noise, (ref_rows, rays_log) in ref.items():
+        got = [r for r in steps if r["noise"] == noise]
+        assert len(got) == len(ref_rows) == 7
+        for g, e in zip(got, ref_rows):
+            assert int(g["scan_index"]) == e["scan_index"]
+            assert int(g["known_voxels"]) == e["known_voxels"]
+            for key in ("expected_sum", "realized_sum", "realized_raw_sum", "estimate_sum_apg", "mae_apg",
+                        "estimate_sum_ogd", "mae_baseline"):
+                assert math.isclose(float(g[key]), e[key], rel_tol=1e-9, abs_tol=1e-9), key
+        srows = {r["learner"]: r for r in summary if r["noise"] == noise}
+        assert set(srows) == {"baseline", "apg", "ogd", "hindsight"}
+        n_rays = sum(e["n"] for e in ref_rows)
+        realized = np.array([e["realized_sum"] for e in ref_rows])
+        for name in ("baseline", "apg", "ogd"):
+            mae = sum(e[f"mae_{name}"] * e["n"] for e in ref_rows) / n_rays
+            view = np.mean(np.abs(np.array([e[f"estimate_sum_{name}"] for e in ref_rows]) - realized))
+            assert math.isclose(float(srows[name]["mae"]), mae, rel_tol=1e-9)
+            assert math.isclose(float(srows[name]["mae_view"]), view, rel_tol=1e-9)
+        base = float(srows["baseline"]["mae"])
+        assert math.isclose(float(srows["apg"]["reduction_pct"]), 100 * (1 - float(srows["apg"]["mae"]) / base), rel_tol=1e-9)
+        l_star = _best_fixed_loss(rays_log, 8, beta)
+        apg_loss = sum(e["mae_apg"] * e["n"] for e in ref_rows)
+        assert math.isclose(float(srows["apg"]["regret"]), apg_loss - l_star, rel_tol=1e-7, abs_tol=1e-9)
+        assert math.isclose(float(srows["hindsight"]["mae"]), l_star / n_rays, rel_tol=1e-7)
+        assert srows["baseline"]["regret"] == "" and srows["ogd"]["regret"] == ""
+        clipped = 100 * sum(e["clipped"] for e in ref_rows) / n_rays
+        assert all(math.isclose(float(r["clipped_pct"]), clipped) for r in srows.values())
+        assert all(r["complete"] == "true" and r["steps"] == "7" and r["rays"] == str(n_rays) for r in srows.values())
+        assert all(r["horizon"] == str(horizon) and r["gain_unit"] == unit for r in srows.values())
+    assert len(rows) == 8
+
+
+def test_bits_per_voxel_realized_gains_stay_within_one_bit_per_voxel(small_sequence, tmp_path):
+    data, _ = small_sequence
+    run_evaluation(data, RunConfig(noise=("impulse",), rays=32, max_range=20.0, gain_unit="bits-per-voxel", beta=0.1),
+                   tmp_path, quiet=True, warn=lambda m: None)
+    for r in _read(tmp_path / "steps.csv"):
+        assert abs(float(r["realized_raw_sum"])) <= int(r["n_rays"])
+        assert 0 <= float(r["realized_sum"]) <= 0.1 * int(r["n_rays"])
+
+
+def _failing_window(monkeypatch, exc, after):
+    original = pipeline._Pass.window
+    calls = {"n": 0}
+
+    def window(self, scans):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise exc
+        return original(self, scans)
+
+    monkeypatch.setattr(pipeline._Pass, "window", window)
+
+
+def test_interrupted_run_keeps_rows_and_marks_summary_incomplete(small_sequence, tmp_path, monkeypatch):
+    data, _ = small_sequence
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.csv").write_text("stale summary of an earlier run\n")
+    _failing_window(monkeypatch, KeyboardInterrupt(), after=3)
+    with pytest.raises(KeyboardInterrupt):
+        run_evaluation(data, RunConfig(rays=16, max_range=15.0), out, quiet=True, warn=lambda m: None)
+    steps = _read(out / "steps.csv")
+    assert len(steps) == 3
+    summary = _read(out / "summary.csv")
+    assert summary and all(r["complete"] == "false" for r in summary)
+    assert {r["noise"] for r in summary} == {"none"} and all(r["steps"] == "3" for r in summary)
+    assert (out / "config.json").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_reader_error_mid_run_is_a_failed_run(small_sequence, tmp_path, monkeypatch):
+    data, _ = small_sequence
+    _failing_window(monkeypatch, InputError(f"{data}:/ouster/data[9]: truncated packet"), after=9)
+    with pytest.raises(RunFailed, match="truncated packet"):
+        run_evaluation(data, RunConfig(rays=16, max_range=15.0), tmp_path, quiet=True, warn=lambda m: None)
+    summary = _read(tmp_path / "summary.csv")
+    assert {r["noise"] for r in summary} == {"none", "gaussian"}
+    assert all(r["complete"] == "false" for r in summary)
+    assert len(_read(tmp_path / "steps.csv")) == 9
+
+
+def test_clipping_warning_names_beta_and_gain_unit(small_sequence, tmp_path):
+    data, _ = small_sequence
+    messages = []
+    run_evaluation(data, RunConfig(noise=("none", "impulse"), rays=16, max_range=15.0, beta=1e-6), tmp_path,
+                   quiet=True, warn=messages.append)
+    assert len(messages) == 1
+    assert "--beta" in messages[0] and "--gain-unit" in messages[0]
+
+
+@pytest.mark.parametrize(
+    "options,flag",
+    [
+        (dict(rays=0), "--rays"), (dict(bins=0), "--bins"), (dict(beta=0.0), "--beta"), (dict(beta=-1.0), "--beta"),
+        (dict(noise="none,salt"), "--noise"), (dict(learners="apg,oracle"), "--learners"),
+        (dict(gain_unit="nats"), "--gain-unit"), (dict(resolution=0.0), "--resolution"),
+        (dict(max_range=-1.0), "--max-range"), (dict(min_range=60.0), "--min-range"), (dict(horizon=0), "--horizon"),
+        (dict(step=0), "--step"), (dict(impulse_prob=2.0), "--impulse-prob"), (dict(ogd_lr=0.0), "--ogd-lr"),
+    ],
+)
+def test_bad_options_fail_before_anything_is_written(small_sequence, tmp_path, options, flag):
+    data, _ = small_sequence
+    out = tmp_path / "never"
+    with pytest.raises(InputError, match=flag):
+        run_evaluation(data, RunConfig(**options), out, quiet=True)
+    assert not out.exists()
+
+
+def test_config_normalises_names_and_always_scores_baseline():
+    cfg = RunConfig(noise="impulse, none,impulse", learners="apg").validated()
+    assert cfg.noise == ("impulse", "none")
+    assert cfg.online_learners == ("baseline", "apg") and cfg.with_hindsight
