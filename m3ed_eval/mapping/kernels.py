@@ -62,14 +62,15 @@ def unpack_voxel(block_key, local):
     return ix, iy, iz
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _hash_slot(key, mask):
-    h = key * _HASH_MULT
-    h = h ^ (h >> 29)
+    # fold the three axis fields together first: low product bits only see low key bits
+    h = (key ^ (key >> KEY_BITS) ^ (key >> (2 * KEY_BITS))) * _HASH_MULT
+    h = h ^ (h >> 32)
     return h & mask
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def find_block(table_keys, table_vals, key):
     """Block slot of a packed block key, or -1 when the block does not exist."""
     mask = table_keys.shape[0] - 1
@@ -83,7 +84,7 @@ def find_block(table_keys, table_vals, key):
         i = (i + 1) & mask
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def insert_block(table_keys, table_vals, key, slot):
     mask = table_keys.shape[0] - 1
     i = _hash_slot(key, mask)
@@ -100,7 +101,7 @@ def rehash(block_keys, n_blocks, table_keys, table_vals):
         insert_block(table_keys, table_vals, block_keys[s], s)
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def obtain_block(table_keys, table_vals, block_keys, counters, key):
     """Slot of a block, created (unknown voxels) if missing; -1 when the pool or table is full.
 
@@ -120,53 +121,63 @@ def obtain_block(table_keys, table_vals, block_keys, counters, key):
 
 
 @njit(cache=True)
-def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
-    """OctoMap's computeRayKeys: the free voxels from origin to end, end voxel excluded.
+def _axis_start(k, o, d, res):
+    """step, tMax, tDelta of one axis, with OctoMap's float32 / double mix."""
+    big = np.finfo(np.float64).max
+    if d > 0:
+        step = 1
+    elif d < 0:
+        step = -1
+    else:
+        return 0, big, big
+    border = (np.float64(k) + 0.5) * res + np.float64(np.float32(step * res * 0.5))
+    return step, (border - np.float64(o)) / np.float64(d), res / abs(np.float64(d))
 
-    Inputs are float32; out is (n_max, 3) int64. Returns how many keys were written (0 when
-    origin and end share a voxel, exactly as OctoMap). The float32/double mix follows OctoMap.
+
+@njit(cache=True)
+def walk_start(ox, oy, oz, ex, ey, ez, res, inv_res):
+    """Initial state of OctoMap's computeRayKeys walk from float32 origin to float32 end.
+
+    Returns (same, keys, steps, tmax, tdelta, end keys, length): `same` when both points share
+    a voxel (OctoMap then walks nothing). The direction is end - origin normalised in float32.
     """
-    kox = voxel_key(ox, inv_res)
-    koy = voxel_key(oy, inv_res)
-    koz = voxel_key(oz, inv_res)
-    kex = voxel_key(ex, inv_res)
-    key_ = voxel_key(ey, inv_res)
-    kez = voxel_key(ez, inv_res)
-    if kox == kex and koy == key_ and koz == kez:
-        return 0
-    n_max = out.shape[0]
-    out[0, 0] = kox
-    out[0, 1] = koy
-    out[0, 2] = koz
-    n = 1
+    kx, ky, kz = voxel_key(ox, inv_res), voxel_key(oy, inv_res), voxel_key(oz, inv_res)
+    kex, key_, kez = voxel_key(ex, inv_res), voxel_key(ey, inv_res), voxel_key(ez, inv_res)
+    same = kx == kex and ky == key_ and kz == kez
     dx = ex - ox
     dy = ey - oy
     dz = ez - oz
     length = np.float32(np.sqrt(np.float64(dx * dx + dy * dy + dz * dz)))
+    if same:
+        length = np.float32(1.0)   # unused; keeps the division below harmless
     dx = dx / length
     dy = dy / length
     dz = dz / length
-    kx, ky, kz = kox, koy, koz
-    big = np.finfo(np.float64).max
-    sx = 1 if dx > 0 else (-1 if dx < 0 else 0)
-    sy = 1 if dy > 0 else (-1 if dy < 0 else 0)
-    sz = 1 if dz > 0 else (-1 if dz < 0 else 0)
-    tmx, tdx = big, big
-    tmy, tdy = big, big
-    tmz, tdz = big, big
-    if sx != 0:
-        border = (np.float64(kx) + 0.5) * res + np.float64(np.float32(sx * res * 0.5))
-        tmx = (border - np.float64(ox)) / np.float64(dx)
-        tdx = res / abs(np.float64(dx))
-    if sy != 0:
-        border = (np.float64(ky) + 0.5) * res + np.float64(np.float32(sy * res * 0.5))
-        tmy = (border - np.float64(oy)) / np.float64(dy)
-        tdy = res / abs(np.float64(dy))
-    if sz != 0:
-        border = (np.float64(kz) + 0.5) * res + np.float64(np.float32(sz * res * 0.5))
-        tmz = (border - np.float64(oz)) / np.float64(dz)
-        tdz = res / abs(np.float64(dz))
-    length64 = np.float64(length)
+    sx, tmx, tdx = _axis_start(kx, ox, dx, res)
+    sy, tmy, tdy = _axis_start(ky, oy, dy, res)
+    sz, tmz, tdz = _axis_start(kz, oz, dz, res)
+    return (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
+            np.float64(length))
+
+
+@njit(cache=True)
+def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
+    """OctoMap's computeRayKeys: the free voxels from origin to end, end voxel excluded.
+
+    Inputs are float32; out is (n_max, 3) int64. Returns how many keys were written (0 when
+    origin and end share a voxel, exactly as OctoMap). Each step advances the axis of the
+    smallest tMax (ties go to the later axis, as OctoMap's comparisons do); the walk stops at
+    the end key or once the smallest tMax passes the ray length.
+    """
+    (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
+     length) = walk_start(ox, oy, oz, ex, ey, ez, res, inv_res)
+    if same:
+        return 0
+    n_max = out.shape[0]
+    out[0, 0] = kx
+    out[0, 1] = ky
+    out[0, 2] = kz
+    n = 1
     while n < n_max:
         if tmx < tmy:
             dim = 0 if tmx < tmz else 2
@@ -183,7 +194,7 @@ def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
             tmz += tdz
         if kx == kex and ky == key_ and kz == kez:
             break
-        if min(tmx, min(tmy, tmz)) > length64:
+        if min(tmx, min(tmy, tmz)) > length:
             break
         out[n, 0] = kx
         out[n, 1] = ky
@@ -265,70 +276,113 @@ def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kin
 
 
 @njit(cache=True)
-def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, stamp, scan_id,
-              counters, touched, start):
-    """Stamp the end voxel of every KIND_HIT ray and append it to `touched` (slot*512+local).
+def _clear_block_bits(slot, block_stamp, scan_bits, scan_id):
+    """Start this scan's 512-bit 'already touched' set of a block, once per block and scan."""
+    block_stamp[slot] = scan_id
+    for w in range(scan_bits.shape[1]):
+        scan_bits[slot, w] = 0
 
-    Resumable: returns (status, ray index to resume at). counters[1] = entries in touched.
+
+@njit(cache=True)
+def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, counters,
+              block_stamp, scan_bits, scan_id, touched, start):
+    """Mark the end voxel of every KIND_HIT ray and append it to `touched` (slot*512+local).
+
+    Per block, a scan stamp and a 512-bit set (one cache line) say which voxels this scan
+    already holds, so that test stays in cache. Resumable: returns (status, ray index to
+    resume at) when the block pool or `touched` is full. counters[1] = entries in touched.
     """
     nt = counters[1]
     for i in range(start, kinds.shape[0]):
         if kinds[i] != KIND_HIT:
             continue
-        ix = voxel_key(ends[i, 0], inv_res)
-        iy = voxel_key(ends[i, 1], inv_res)
-        iz = voxel_key(ends[i, 2], inv_res)
-        slot = obtain_block(table_keys, table_vals, block_keys, counters, pack_block(ix, iy, iz))
+        kx = voxel_key(ends[i, 0], inv_res)
+        ky = voxel_key(ends[i, 1], inv_res)
+        kz = voxel_key(ends[i, 2], inv_res)
+        slot = obtain_block(table_keys, table_vals, block_keys, counters, pack_block(kx, ky, kz))
         if slot < 0:
             counters[1] = nt
             return NEED_BLOCKS, i
-        loc = local_index(ix, iy, iz)
-        if stamp[slot, loc] != scan_id:
-            if nt >= touched.shape[0]:
-                counters[1] = nt
-                return NEED_TOUCHED, i
-            stamp[slot, loc] = scan_id
-            touched[nt] = slot * BLOCK_VOXELS + loc
-            nt += 1
+        if block_stamp[slot] != scan_id:
+            _clear_block_bits(slot, block_stamp, scan_bits, scan_id)
+        loc = local_index(kx, ky, kz)
+        bit = np.int64(1) << (loc & 63)
+        if scan_bits[slot, loc >> 6] & bit:
+            continue
+        if nt >= touched.shape[0]:
+            counters[1] = nt
+            return NEED_TOUCHED, i
+        scan_bits[slot, loc >> 6] |= bit
+        touched[nt] = slot * BLOCK_VOXELS + loc
+        nt += 1
     counters[1] = nt
     return DONE, kinds.shape[0]
 
 
 @njit(cache=True)
 def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_vals, block_keys,
-              stamp, scan_id, counters, touched, start):
-    """Walk every HIT / FREE ray and append its not yet stamped free voxels to `touched`.
+              counters, block_stamp, scan_bits, scan_id, touched, start):
+    """Walk every HIT / FREE ray (as ray_keys) and append its free voxels to `touched`.
 
-    Voxels already stamped this scan (occupied end voxels, or free from another ray) are
-    skipped, so each voxel is updated once and occupied wins. Resumable like mark_hits.
+    Voxels this scan already holds (occupied end voxels, or free from another ray) are
+    skipped, so each voxel is updated once and occupied wins. Resumable like mark_hits; a
+    resumed ray is walked again, which only revisits voxels it already holds. The walk is
+    written out here (not via ray_keys) because a per-voxel call costs more than the walk.
     """
-    buf = np.empty((longest + 8, 3), dtype=np.int64)
     nt = counters[1]
-    last_key = np.int64(-1)
-    last_slot = -1
+    cur_key = np.int64(EMPTY)
+    cur_slot = np.int64(-1)
+    max_steps = longest + 8
     for i in range(start, kinds.shape[0]):
         if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
             continue
-        n = ray_keys(origins[i, 0], origins[i, 1], origins[i, 2],
-                     ends[i, 0], ends[i, 1], ends[i, 2], res, inv_res, buf)
-        for j in range(n):
-            ix, iy, iz = buf[j, 0], buf[j, 1], buf[j, 2]
-            bkey = pack_block(ix, iy, iz)
-            if bkey != last_key:
+        (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
+         length) = walk_start(origins[i, 0], origins[i, 1], origins[i, 2],
+                              ends[i, 0], ends[i, 1], ends[i, 2], res, inv_res)
+        if same:
+            continue
+        steps = 0
+        while True:
+            # visit (kx, ky, kz): the origin voxel first, then every voxel the walk enters
+            bkey = pack_block(kx, ky, kz)
+            if bkey != cur_key:
                 slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
                 if slot < 0:
                     counters[1] = nt
                     return NEED_BLOCKS, i
-                last_key = bkey
-                last_slot = slot
-            loc = local_index(ix, iy, iz)
-            if stamp[last_slot, loc] != scan_id:
+                cur_key = bkey
+                cur_slot = slot
+                if block_stamp[cur_slot] != scan_id:
+                    _clear_block_bits(cur_slot, block_stamp, scan_bits, scan_id)
+            loc = local_index(kx, ky, kz)
+            bit = np.int64(1) << (loc & 63)
+            if not (scan_bits[cur_slot, loc >> 6] & bit):
                 if nt >= touched.shape[0]:
                     counters[1] = nt
                     return NEED_TOUCHED, i
-                stamp[last_slot, loc] = scan_id
-                touched[nt] = last_slot * BLOCK_VOXELS + loc
+                scan_bits[cur_slot, loc >> 6] |= bit
+                touched[nt] = cur_slot * BLOCK_VOXELS + loc
                 nt += 1
+            steps += 1
+            if steps > max_steps:
+                break
+            if tmx < tmy:
+                dim = 0 if tmx < tmz else 2
+            else:
+                dim = 1 if tmy < tmz else 2
+            if dim == 0:
+                kx += sx
+                tmx += tdx
+            elif dim == 1:
+                ky += sy
+                tmy += tdy
+            else:
+                kz += sz
+                tmz += tdz
+            if kx == kex and ky == key_ and kz == kez:
+                break
+            if min(tmx, min(tmy, tmz)) > length:
+                break
     counters[1] = nt
     return DONE, kinds.shape[0]
 
@@ -347,6 +401,26 @@ def probability_of(log_odds):
     return 1.0 - 1.0 / (1.0 + np.exp(np.float64(log_odds)))
 
 
+ENTROPY_CACHE = 4096
+
+
+def new_entropy_cache():
+    """Direct-mapped memo of H(p(L)) keyed by the float32 log-odds value (few distinct ones)."""
+    return np.full(ENTROPY_CACHE, np.nan, dtype=np.float32), np.zeros(ENTROPY_CACHE)
+
+
+@njit(cache=True, inline='always')
+def entropy_of(L, cache_l, cache_h):
+    """entropy_bits(probability_of(L)) through the memo; identical values either way."""
+    i = np.int64(abs(np.float64(L)) * 4099.37) & (ENTROPY_CACHE - 1)
+    if cache_l[i] == L:
+        return cache_h[i]
+    h = entropy_bits(probability_of(L))
+    cache_l[i] = L
+    cache_h[i] = h
+    return h
+
+
 @njit(cache=True)
 def updated(log_odds, delta, lo, hi):
     """One clamped log-odds update in float32, as OctoMap's updateNodeLogOdds."""
@@ -359,7 +433,8 @@ def updated(log_odds, delta, lo, hi):
 
 
 @njit(cache=True)
-def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi, totals):
+def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi, totals,
+                  cache_l, cache_h):
     """Apply hit to touched[:n_occupied] and miss to the rest; keep running map totals.
 
     totals (float64): [known, occupied, entropy_bits of known voxels]. log_odds / known are
@@ -371,7 +446,7 @@ def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo
         loc = f - slot * BLOCK_VOXELS
         before = log_odds[slot, loc]
         if known[slot, loc]:
-            totals[2] -= entropy_bits(probability_of(before))
+            totals[2] -= entropy_of(before, cache_l, cache_h)
             if before > 0:
                 totals[1] -= 1.0
         else:
@@ -379,7 +454,7 @@ def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo
             known[slot, loc] = 1
         after = updated(before, hit if t < n_occupied else miss, lo, hi)
         log_odds[slot, loc] = after
-        totals[2] += entropy_bits(probability_of(after))
+        totals[2] += entropy_of(after, cache_l, cache_h)
         if after > 0:
             totals[1] += 1.0
 
@@ -421,7 +496,7 @@ def lookup_log_odds(points, inv_res, table_keys, table_vals, log_odds, known, ou
             out_known[i] = True
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc):
     """(known, log_odds) of a voxel given its packed block key and local index."""
     slot = find_block(table_keys, table_vals, bkey)
@@ -432,7 +507,8 @@ def _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc):
 
 @njit(cache=True)
 def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds, known,
-              hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets):
+              hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets,
+              cache_l, cache_h):
     """Expected gain (DESIGN 5) of rays from origins along dirs out to max_range.
 
     V_j = the free walk plus the end voxel (both ends included). With `record`, the voxels and
@@ -465,15 +541,21 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
         prod_free = 1.0      # probability that the beam got through all voxels so far
         miss_gain = 0.0      # entropy removed by misses on all voxels so far
         r = 0.0
+        cur_key = np.int64(EMPTY)
+        cur_slot = np.int64(-1)
         for k in range(n):
             ix, iy, iz = buf[k, 0], buf[k, 1], buf[k, 2]
             bkey = pack_block(ix, iy, iz)
             loc = local_index(ix, iy, iz)
-            is_known, L = _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc)
+            if bkey != cur_key:
+                cur_key = bkey
+                cur_slot = find_block(table_keys, table_vals, bkey)
+            is_known = cur_slot >= 0 and known[cur_slot, loc] != 0
+            L = log_odds[cur_slot, loc] if is_known else np.float32(0.0)
             o = probability_of(L) if is_known else 0.5
-            h = entropy_bits(o) if is_known else 1.0
-            h_hit = entropy_bits(probability_of(updated(L, hit, lo, hi)))
-            h_miss = entropy_bits(probability_of(updated(L, miss, lo, hi)))
+            h = entropy_of(L, cache_l, cache_h) if is_known else 1.0
+            h_hit = entropy_of(updated(L, hit, lo, hi), cache_l, cache_h)
+            h_miss = entropy_of(updated(L, miss, lo, hi), cache_l, cache_h)
             r += prod_free * o * (miss_gain + h - h_hit)
             miss_gain += h - h_miss
             prod_free *= 1.0 - o
@@ -493,14 +575,14 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
 
 @njit(cache=True)
 def realized_from_record(offsets, rec_block, rec_local, rec_h, table_keys, table_vals,
-                         log_odds, known, out):
+                         log_odds, known, out, cache_l, cache_h):
     """r*_j = sum over the recorded V_j of H(before) - H(now)."""
     for j in range(offsets.shape[0] - 1):
         s = 0.0
         for t in range(offsets[j], offsets[j + 1]):
             is_known, L = _voxel_state(table_keys, table_vals, log_odds, known,
                                        rec_block[t], rec_local[t])
-            h_now = entropy_bits(probability_of(L)) if is_known else 1.0
+            h_now = entropy_of(L, cache_l, cache_h) if is_known else 1.0
             s += rec_h[t] - h_now
         out[j] = s
 

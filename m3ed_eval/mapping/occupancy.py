@@ -73,7 +73,8 @@ class RayProbe:
         out = np.zeros(len(self.voxel_counts), dtype=np.float64)
         m = occupancy_map
         K.realized_from_record(self._offsets, self._block, self._local, self._h_before,
-                               m._table_keys, m._table_vals, m._log_odds, m._known, out)
+                               m._table_keys, m._table_vals, m._log_odds, m._known, out,
+                               *m._entropy_cache)
         return out
 
 
@@ -130,7 +131,9 @@ class OccupancyMap:
         self._block_keys = np.full(n, K.EMPTY, dtype=np.int64)
         self._log_odds = np.zeros((n, K.BLOCK_VOXELS), dtype=np.float32)
         self._known = np.zeros((n, K.BLOCK_VOXELS), dtype=np.uint8)
-        self._stamp = np.zeros((n, K.BLOCK_VOXELS), dtype=np.int32)
+        self._block_stamp = np.zeros(n, dtype=np.int64)
+        self._scan_bits = np.zeros((n, K.BLOCK_VOXELS // 64), dtype=np.int64)
+        self._entropy_cache = K.new_entropy_cache()
         self._touched = np.empty(1 << 18, dtype=np.int64)
         self._counters = np.zeros(2, dtype=np.int64)   # [blocks in use, touched entries]
         self._totals = np.zeros(3, dtype=np.float64)   # [known, occupied, entropy bits]
@@ -156,7 +159,8 @@ class OccupancyMap:
         self._block_keys = grown(self._block_keys, K.EMPTY)
         self._log_odds = grown(self._log_odds, 0)
         self._known = grown(self._known, 0)
-        self._stamp = grown(self._stamp, 0)
+        self._block_stamp = grown(self._block_stamp, 0)
+        self._scan_bits = grown(self._scan_bits, 0)
         self._table_keys = np.full(2 * n_new, K.EMPTY, dtype=np.int64)
         self._table_vals = np.full(2 * n_new, -1, dtype=np.int32)
         K.rehash(self._block_keys, used, self._table_keys, self._table_vals)
@@ -204,8 +208,9 @@ class OccupancyMap:
         start = 0
         while True:
             status, start = K.mark_hits(ends, kinds, self.inv_resolution, self._table_keys,
-                                        self._table_vals, self._block_keys, self._stamp, sid,
-                                        self._counters, self._touched, start)
+                                        self._table_vals, self._block_keys, self._counters,
+                                        self._block_stamp, self._scan_bits, sid,
+                                        self._touched, start)
             if status == K.DONE:
                 break
             self._grow(status)
@@ -214,14 +219,15 @@ class OccupancyMap:
         while True:
             status, start = K.mark_free(org, ends, kinds, self.resolution, self.inv_resolution,
                                         longest, self._table_keys, self._table_vals,
-                                        self._block_keys, self._stamp, sid, self._counters,
-                                        self._touched, start)
+                                        self._block_keys, self._counters, self._block_stamp,
+                                        self._scan_bits, sid, self._touched, start)
             if status == K.DONE:
                 break
             self._grow(status)
         n_touched = int(self._counters[1])
         K.apply_updates(self._touched, n_touched, n_occupied, self._log_odds, self._known,
-                        self._hit, self._miss, self._lo, self._hi, self._totals)
+                        self._hit, self._miss, self._lo, self._hi, self._totals,
+                        *self._entropy_cache)
         self.scans_integrated += 1
         kr, kn = kinds[:n_ret], kinds[n_ret:]
         counts = np.bincount(kr, minlength=5)
@@ -296,7 +302,7 @@ class OccupancyMap:
         used = K.gain_rays(o, d, self.max_range, self.resolution, self.inv_resolution,
                            self._table_keys, self._table_vals, self._log_odds, self._known,
                            self._hit, self._miss, self._lo, self._hi, record, gains, counts,
-                           rec_block, rec_local, rec_h, offsets)
+                           rec_block, rec_local, rec_h, offsets, *self._entropy_cache)
         if record:
             return RayProbe(gains, counts, offsets, rec_block[:used].copy(),
                             rec_local[:used].copy(), rec_h[:used].copy())
@@ -319,7 +325,8 @@ class OccupancyMap:
         """known, occupied, free voxel counts, entropy_bits (sum of H over known voxels), bytes."""
         known, occupied, entropy = self._totals
         nbytes = sum(a.nbytes for a in (self._table_keys, self._table_vals, self._block_keys,
-                                        self._log_odds, self._known, self._stamp, self._touched))
+                                        self._log_odds, self._known, self._block_stamp,
+                                        self._scan_bits, self._touched))
         return {"known": int(known), "occupied": int(occupied), "free": int(known - occupied),
                 "entropy_bits": float(entropy), "bytes": int(nbytes), "blocks": self.n_blocks}
 
