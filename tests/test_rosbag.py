@@ -3,6 +3,7 @@ TF chains, `convert`, and bad input through the CLI. Every bag is written here w
 from __future__ import annotations
 
 import sqlite3
+import struct
 from pathlib import Path
 
 import h5py
@@ -129,6 +130,46 @@ def strip_definitions(bag_dir: Path, msgtype: str) -> None:
         con.execute("DELETE FROM message_definitions WHERE topic_type = ?", (msgtype,))
 
 
+def _mcap_record(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _mcap_str(text: str) -> bytes:
+    raw = text.encode()
+    return struct.pack("<I", len(raw)) + raw
+
+
+def sqlite_bag_to_mcap(src: Path, dst: Path) -> Path:
+    """Rewrite a ROS 2 sqlite3 bag as an mcap bag (rosbags 0.9 writes only sqlite3): one
+    unchunked data section without summary, which MCAP readers scan record by record."""
+    db = next(src.glob("*.db3"))
+    with sqlite3.connect(db) as con:
+        defs = dict(con.execute("SELECT topic_type, encoded_message_definition FROM message_definitions"))
+        topics = con.execute("SELECT id, name, type FROM topics ORDER BY id").fetchall()
+        messages = con.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id").fetchall()
+    magic = b"\x89MCAP0\r\n"
+    out = [magic, _mcap_record(0x01, _mcap_str("ros2") + _mcap_str("test"))]
+    schema_ids: dict[str, int] = {}
+    for topic_id, name, msgtype in topics:
+        if msgtype not in schema_ids:
+            schema_ids[msgtype] = len(schema_ids) + 1
+            body = struct.pack("<H", schema_ids[msgtype]) + _mcap_str(msgtype) + _mcap_str("ros2msg") + _mcap_str(defs[msgtype])
+            out.append(_mcap_record(0x03, body))
+        body = struct.pack("<HH", topic_id, schema_ids[msgtype]) + _mcap_str(name) + _mcap_str("cdr") + struct.pack("<I", 0)
+        out.append(_mcap_record(0x04, body))
+    for seq, (topic_id, t_ns, data) in enumerate(messages):
+        out.append(_mcap_record(0x05, struct.pack("<HIQQ", topic_id, seq, t_ns, t_ns) + bytes(data)))
+    out.append(_mcap_record(0x0F, struct.pack("<I", 0)))
+    out.append(_mcap_record(0x02, struct.pack("<QQI", 0, 0, 0)))
+    out.append(magic)
+    dst.mkdir()
+    (dst / f"{dst.name}.mcap").write_bytes(b"".join(out))
+    meta = (src / "metadata.yaml").read_text()
+    meta = meta.replace("storage_identifier: sqlite3", "storage_identifier: mcap").replace(db.name, f"{dst.name}.mcap")
+    (dst / "metadata.yaml").write_text(meta)
+    return dst
+
+
 def bag_path(tmp_path: Path, version: str, name: str = "bag") -> Path:
     return tmp_path / (f"{name}.bag" if version == "ros1" else name)
 
@@ -250,6 +291,16 @@ def test_packet_bag_matches_hdf5(tmp_path, synth_seqs, version, profile, msgtype
     d = ds.describe()
     assert d["lidar_topic"].startswith(PACKET_TOPIC) and d["sweeps"] == 4
     assert set(d["topics"]) == {PACKET_TOPIC, METADATA_TOPIC, "/odom" if pose_kind == "odometry" else "/tf"}
+
+
+def test_packet_bag_mcap_storage(tmp_path, synth_seqs):
+    seq = synth_seqs["LEGACY"]
+    src = write_packet_bag(tmp_path / "sq", "ros2", seq, "LEGACY", "ouster_ros/msg/PacketMsg", "odometry")
+    path = sqlite_bag_to_mcap(src, tmp_path / "mc")
+    ds = RosbagDataset(path)
+    assert ds.format == "ROS 2 bag (mcap)"
+    assert_same_scans(list(ds), list(M3EDDataset(seq["data"])))
+    assert len(list(RosbagDataset(path / "mc.mcap"))) == 4  # the storage file names its folder
 
 
 def test_packet_bag_incomplete_sweeps_and_selection(tmp_path, synth_seqs):
