@@ -53,13 +53,20 @@ def _echo_description(description: dict, indent: int = 0) -> None:
 @click.option("--poses", type=click.Path(path_type=str), default=None, help="Pose file (default: <seq>_pose_gt.h5 beside DATA).")
 @click.option("--deskew/--no-deskew", default=True, show_default=True, help="Count skips as a run with this setting would.")
 @click.option("--json", "as_json", is_flag=True, help="Print the description as JSON.")
-def info(data: str, poses: str | None, deskew: bool, as_json: bool) -> None:
+@click.option("--lidar-topic", default=None, help="Bags: the Ouster topic.")
+@click.option("--pose-topic", default=None, help="Bags: the pose topic.")
+@click.option("--world-frame", default=None, help="Bags: the TF world frame.")
+@click.option("--extrinsic", type=click.Path(path_type=str), default=None, help="Bags: sensor extrinsic file.")
+@click.option("--metadata", "metadata_path", type=click.Path(path_type=str), default=None, help="Bags: Ouster metadata JSON.")
+def info(data: str, poses: str | None, deskew: bool, as_json: bool, **bag_options) -> None:
     """Describe a recording: sensor, mode, profile, sweeps, duration, pose coverage, skips."""
     import json
 
-    from .datasets import open_dataset
+    from .datasets import is_rosbag, open_dataset
 
-    options = {"deskew": deskew}
+    options = {"deskew": deskew, **{k: v for k, v in bag_options.items() if v is not None}}
+    if "metadata_path" in options and not is_rosbag(data):
+        raise InputError(f"{data}: --metadata only applies to ROS bags (M3ED files carry /ouster/metadata)")
     if poses is not None:
         options["pose_path"] = poses
     description = open_dataset(data, **options).describe()
@@ -157,6 +164,41 @@ def run(ctx, data: str, out_dir: str | None, **options) -> None:
 
 
 # --- batch / plot commands (batch, plots): insert below this line ---
+
+
+@cli.command()
+@click.argument("manifest", type=click.Path(path_type=str))
+@click.option("--out", "out_dir", type=click.Path(path_type=str), default=None,
+              help="Output folder (default: out/<manifest name>).")  # fmt: skip
+@click.option("--jobs", "-j", "n_jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Jobs at a time: 1 runs them one by one in this process, N > 1 on a local process pool "
+                   "(with dask: workers of a local Dask cluster when no --scheduler is given).")  # fmt: skip
+@click.option("--executor", type=click.Choice(["local", "dask"]), default="local", show_default=True,
+              help="local: this machine; dask: a dask.distributed cluster (extra 'distributed').")  # fmt: skip
+@click.option("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (with --executor dask).")
+@click.option("--force", is_flag=True, help="Rerun jobs whose folder already holds a complete summary.csv.")
+@click.pass_context
+def batch(ctx, manifest: str, out_dir: str | None, n_jobs: int, executor: str, scheduler: str | None, force: bool) -> None:
+    """Run a TOML manifest: one run per (sequence, noise, seed), then batch_summary.csv and failures.csv."""
+    from pathlib import Path
+
+    from .batch import run_batch
+
+    out = out_dir if out_dir is not None else str(Path("out") / Path(manifest).stem)
+    result = run_batch(manifest, out, n_jobs=n_jobs, executor=executor, scheduler=scheduler, force=force,
+                       quiet=ctx.obj["quiet"], echo=click.echo)  # fmt: skip
+    if result.failures:
+        raise RunFailed(f"{len(result.failures)} of {len(result.jobs)} jobs failed; see {result.out_dir / 'failures.csv'}")
+
+
+@cli.command()
+@click.argument("run_dir", type=click.Path(path_type=str))
+@click.option("--out", "out_path", type=click.Path(path_type=str), default=None, help="PNG file (default: RUN_DIR/plot.png).")
+def plot(run_dir: str, out_path: str | None) -> None:
+    """Plot a run's per-step view error of each learner and its expected vs realized gains (PNG)."""
+    from .plots import plot_run
+
+    click.echo(f"wrote {plot_run(run_dir, out_path)}")
 
 
 # --- convert command (rosbag): insert below this line ---
