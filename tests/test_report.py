@@ -1,0 +1,119 @@
+"""CSV/JSON writers: exact round trips, RFC 4180 quoting, flushing, atomic replacement, the table."""
+import csv
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from m3ed_eval.errors import InputError
+from m3ed_eval.report import (
+    CsvRowWriter,
+    check_writable,
+    fmt,
+    format_table,
+    input_file_record,
+    sha256_text,
+    steps_columns,
+    write_csv_atomic,
+    write_json_atomic,
+)
+
+
+def test_floats_round_trip_exactly_and_blanks_are_empty():
+    rng = np.random.default_rng(0)
+    for x in np.concatenate([rng.normal(size=200) * 10.0 ** rng.integers(-12, 12, 200), [0.0, -0.0, 1e300]]):
+        assert float(fmt(float(x))) == float(x)
+        assert float(fmt(np.float64(x))) == float(x)
+    assert fmt(None) == "" and fmt(float("nan")) == ""
+    assert fmt(True) == "true" and fmt(False) == "false" and fmt(np.bool_(True)) == "true"
+    assert fmt(7) == "7" and fmt(np.int64(-3)) == "-3"
+    assert "," not in fmt(1234567.5)
+
+
+def test_row_writer_flushes_each_row_and_quotes_per_rfc4180(tmp_path):
+    path = tmp_path / "x.csv"
+    w = CsvRowWriter(path, ["a", "b", "c"])
+    w.write({"a": 'he said "hi", then left', "b": 0.1, "c": None})
+    with open(path, newline="") as fh:  # readable while the writer is still open
+        rows = list(csv.reader(fh))
+    assert rows == [["a", "b", "c"], ['he said "hi", then left', "0.1", ""]]
+    w.write({"a": "line\nbreak", "b": 2})
+    w.close()
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[2] == ["line\nbreak", "2", ""]
+    raw = path.read_bytes()
+    assert b"\r\n" not in raw and raw.endswith(b"\n")
+    assert raw.startswith(b"a,b,c\n")
+
+
+def test_atomic_csv_replaces_whole_files_and_leaves_nothing_behind_on_failure(tmp_path):
+    path = tmp_path / "summary.csv"
+    write_csv_atomic(path, ["k", "v"], [{"k": "x", "v": 1.5}])
+    assert path.read_text() == "k,v\nx,1.5\n"
+
+    class Boom:
+        def __str__(self):
+            raise RuntimeError("cannot format")
+
+    with pytest.raises(RuntimeError):
+        write_csv_atomic(path, ["k", "v"], [{"k": "y", "v": 2.0}, {"k": Boom(), "v": 3.0}])
+    assert path.read_text() == "k,v\nx,1.5\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.csv"]
+
+
+def test_json_is_sorted_and_atomic(tmp_path):
+    path = tmp_path / "config.json"
+    write_json_atomic(path, {"b": np.float64(0.25), "a": [np.int64(1)], "p": tmp_path})
+    text = path.read_text()
+    assert json.loads(text) == {"a": [1], "b": 0.25, "p": str(tmp_path)}
+    assert text.index('"a"') < text.index('"b"') and text.endswith("\n")
+
+
+def test_unwritable_out_is_an_input_error_naming_out(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(InputError, match="--out"):
+        check_writable(blocker / "run")
+    with pytest.raises(InputError, match="--out"):
+        check_writable(blocker)
+    made = check_writable(tmp_path / "new" / "run")
+    assert made.is_dir() and list(made.iterdir()) == []
+
+
+def test_metadata_digest_and_file_record(tmp_path):
+    text = '{"lidar_mode": "1024x10"}'
+    assert sha256_text(text) == hashlib.sha256(text.encode()).hexdigest()
+    assert sha256_text(text.encode()) == sha256_text(text)
+    assert sha256_text({"b": 1, "a": 2}) == sha256_text({"a": 2, "b": 1})
+    assert sha256_text(None) is None
+    f = tmp_path / "seq_data.h5"
+    f.write_bytes(b"\0" * 1234)
+    rec = input_file_record(f, text)
+    assert rec == {"path": str(f), "size_bytes": 1234, "metadata_sha256": hashlib.sha256(text.encode()).hexdigest()}
+
+
+def test_steps_columns_follow_the_design_order():
+    assert steps_columns(["baseline", "apg"]) == [
+        "noise", "step", "scan_index", "t_us", "n_points", "n_rays", "expected_sum", "realized_sum",
+        "realized_raw_sum", "estimate_sum_baseline", "estimate_sum_apg", "mae_baseline", "mae_apg",
+        "known_voxels", "map_entropy_bits",
+    ]
+
+
+def test_table_has_a_row_per_learner_a_column_per_noise_and_the_reduction():
+    rows = []
+    maes = {("none", "baseline"): 0.5, ("none", "apg"): 0.4, ("impulse", "baseline"): 0.8, ("impulse", "apg"): 0.2}
+    for (noise, learner), mae in maes.items():
+        rows.append({"noise": noise, "learner": learner, "mae": mae, "mae_view": 10 * mae})
+    table = format_table(rows, ["none", "impulse"], "bits-per-ray")
+    lines = table.splitlines()
+    assert "bits-per-ray" in lines[0]
+    assert lines[1].split() == ["none", "impulse"]
+    assert lines[2].split() == ["Baseline", "0.5000", "0.8000"]
+    assert lines[3].split() == ["Ours", "(apg)", "0.4000", "0.2000"]
+    assert lines[4].split()[-2:] == ["20.0", "75.0"]
+    view = format_table(rows, ["none", "impulse"], metric="mae_view").splitlines()
+    assert view[2].split()[-2:] == ["5.0000", "8.0000"]
+    assert view[4].split()[-2:] == ["20.0", "75.0"]
