@@ -93,6 +93,13 @@ class Bag:
         msg = self.T["geometry_msgs/msg/PoseStamped"](header=self.header(t_us, frame), pose=self.pose(M))
         self.write(topic, "geometry_msgs/msg/PoseStamped", t_us * 1000, msg)
 
+    def pose_cov_stamped(self, topic, t_us, M, frame="world"):
+        msg = self.T["geometry_msgs/msg/PoseWithCovarianceStamped"](
+            header=self.header(t_us, frame),
+            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(M), covariance=np.zeros(36)),
+        )
+        self.write(topic, "geometry_msgs/msg/PoseWithCovarianceStamped", t_us * 1000, msg)
+
     def tf(self, topic, t_us, links):
         """links: (parent, child, 4x4) stamped at t_us."""
         tfs = [
@@ -237,13 +244,16 @@ def column_time_ns(packet: np.ndarray, profile: str) -> int:
     return int(packet[start : start + 8].view("<u8")[0])
 
 
-def write_packet_bag(path, version, seq, profile, msgtype, pose_kind, drop=()):
+def write_packet_bag(path, version, seq, profile, msgtype, pose_kind, drop=(), ros_minus_sensor_us=0):
     """The synthetic sweeps' packets (M3ED's trailing byte kept, as in M3ED's bags), the
-    metadata string and the ground truth poses as Odometry or a TF link world -> os_sensor."""
+    metadata string and the ground truth poses as Odometry or a TF link world -> os_sensor.
+    Packets are received at their first column's time plus `ros_minus_sensor_us`, the offset
+    of the ROS clock (bag times, pose stamps) from the sensor's clock."""
+    shift_ns = int(ros_minus_sensor_us) * 1000
     with Bag(path, version) as bag:
         first_ns = column_time_ns(seq["packets"][0, 0], profile)
-        bag.string(METADATA_TOPIC, first_ns - 1000, seq["metadata"])
-        for t_us, M in zip(seq["pose_ts"], seq["pose_T"]):
+        bag.string(METADATA_TOPIC, first_ns + shift_ns - 1000, seq["metadata"])
+        for t_us, M in zip(seq["pose_ts"] + ros_minus_sensor_us, seq["pose_T"]):
             if pose_kind == "odometry":
                 bag.odometry("/odom", t_us, M)
             else:
@@ -251,7 +261,7 @@ def write_packet_bag(path, version, seq, profile, msgtype, pose_kind, drop=()):
         for s, sweep in enumerate(seq["packets"]):
             for p, packet in enumerate(sweep):
                 if (s, p) not in drop:
-                    bag.packet(PACKET_TOPIC, msgtype, column_time_ns(packet, profile), packet)
+                    bag.packet(PACKET_TOPIC, msgtype, column_time_ns(packet, profile) + shift_ns, packet)
     return path
 
 
@@ -319,6 +329,25 @@ def test_packet_bag_incomplete_sweeps_and_selection(tmp_path, synth_seqs):
     no_deskew = list(RosbagDataset(path, deskew=False, start=1, stop=2))
     ref = [s for s in M3EDDataset(seq["data"], deskew=False) if s.index == 1]
     assert_same_scans(no_deskew, ref)
+
+
+def test_packet_bag_sensor_clock_not_on_ros_time(tmp_path, synth_seqs):
+    """A sensor counting from power-on: column times keep their spacing, moved to the receive
+    time of each sweep's first packet, so they land on the ROS clock of the poses."""
+    seq = synth_seqs["LEGACY"]
+    shift_us = 1_600_000_000_000_000
+    path = write_packet_bag(tmp_path / "boot.bag", "ros1", seq, "LEGACY", "ouster_ros/msg/PacketMsg", "odometry",
+                            ros_minus_sensor_us=shift_us)  # fmt: skip
+    ds = RosbagDataset(path)
+    got = list(ds)
+    want = list(M3EDDataset(seq["data"]))
+    assert len(got) == len(want) == 4 and ds.skipped == {}
+    assert ds.clock.startswith("bag receive time")
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a.column_ts_us - shift_us, b.column_ts_us, rtol=0, atol=0.5)
+        assert abs(a.ts_start_us - shift_us - b.ts_start_us) <= 1
+        # 0.25 us time quantisation at ROS epoch times, at a few m/s: well under 1e-5 m.
+        np.testing.assert_allclose(a.points_world(), b.points_world(), rtol=0, atol=1e-5)
 
 
 def test_packet_bag_with_metadata_file_and_pose_file(tmp_path, synth_seqs):
@@ -445,6 +474,8 @@ def write_cloud_bag(path, version, convention, shape, n_clouds=3, pose="pose_sta
                 bag.pose_stamped("/pose", t_us, M)
             elif pose == "odometry_base":
                 bag.odometry("/odom", t_us, M @ invert_rigid(EXTRINSIC), child="base_link")
+            elif pose == "pose_cov_base":
+                bag.pose_cov_stamped("/amcl_pose", t_us, M @ invert_rigid(EXTRINSIC))
             elif pose == "tf_chain":
                 bag.tf("/tf", t_us, [("odom", "base_link", M @ invert_rigid(EXTRINSIC))])
         if pose == "tf_chain":
@@ -509,13 +540,16 @@ def test_pointcloud2_no_deskew_uses_end_pose(tmp_path):
 # ----------------------------------------------------------------------------- pose sources
 
 
-@pytest.mark.parametrize("source", ["tf_chain", "odometry_base"])
+@pytest.mark.parametrize("source", ["tf_chain", "odometry_base", "pose_cov_base"])
 def test_chain_with_static_extrinsic_matches_closed_form(tmp_path, source):
     path, truths = write_cloud_bag(tmp_path / source, "ros2", "t", (1, 150), pose=source)
     extrinsic = None
     if source == "odometry_base":
         extrinsic = tmp_path / "extrinsic.txt"
         np.savetxt(extrinsic, EXTRINSIC)
+    elif source == "pose_cov_base":
+        extrinsic = tmp_path / "extrinsic.npy"
+        np.save(extrinsic, EXTRINSIC)
     ds = RosbagDataset(path, extrinsic=extrinsic)
     if source == "tf_chain":
         assert ds.world_frame == "odom"  # the root of os_sensor's tree
@@ -525,6 +559,16 @@ def test_chain_with_static_extrinsic_matches_closed_form(tmp_path, source):
     for scan, (_, truth, t_us) in zip(scans, truths):
         np.testing.assert_allclose(scan.column_poses, motion(t_us), rtol=0, atol=1e-9)
         np.testing.assert_allclose(scan.points_world(), truth, rtol=0, atol=1e-8)
+
+
+def test_bad_extrinsic(tmp_path):
+    path, _ = write_cloud_bag(tmp_path / "e.bag", "ros1", "t", (1, 20), n_clouds=1)
+    bad = tmp_path / "e.txt"
+    bad.write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n")
+    with pytest.raises(InputError, match="expected 16 numbers"):
+        RosbagDataset(path, extrinsic=bad)
+    with pytest.raises(InputError, match="not a rigid transform"):
+        RosbagDataset(path, extrinsic=np.diag([2.0, 1.0, 1.0, 1.0]))
 
 
 def test_tf_two_dynamic_links_and_named_world(tmp_path):
