@@ -33,9 +33,9 @@ def _echo_description(description: dict, indent: int = 0) -> None:
     width = max((len(k) for k in description), default=0)
     pad = " " * indent
     for key, value in description.items():
-        label = key.replace("_", " ")
+        label = key if "/" in key else key.replace("_", " ")  # topic names stay as they are
         for unit in (" us", " s", " hz"):
-            if label.endswith(unit):
+            if label.endswith(unit) and "/" not in key:
                 label = f"{label[: -len(unit)]} ({unit.strip().replace('hz', 'Hz')})"
         if isinstance(value, dict):
             click.echo(f"{pad}{label}:")
