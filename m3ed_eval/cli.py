@@ -28,15 +28,24 @@ def cli(ctx: click.Context, debug: bool, quiet: bool) -> None:
 # --- info / synth commands (datasets): insert below this line ---
 
 
+def _description_label(key: str) -> str:
+    """`pose_rate_hz` -> `pose rate (Hz)`; keys with a slash (topic names) stay as they are."""
+    if "/" in key:
+        return key
+    label = key.replace("_", " ")
+    for unit, shown in ((" us", "us"), (" s", "s"), (" hz", "Hz")):
+        if label.endswith(unit):
+            return f"{label[: -len(unit)]} ({shown})"
+    return label
+
+
 def _echo_description(description: dict, indent: int = 0) -> None:
     """Print a reader's describe() dict as aligned `key: value` lines (nested dicts indented)."""
-    width = max((len(k) for k in description), default=0)
+    labels = {key: _description_label(key) for key in description}
+    width = max((len(label) for label in labels.values()), default=0)
     pad = " " * indent
     for key, value in description.items():
-        label = key if "/" in key else key.replace("_", " ")  # topic names stay as they are
-        for unit in (" us", " s", " hz"):
-            if label.endswith(unit) and "/" not in key:
-                label = f"{label[: -len(unit)]} ({unit.strip().replace('hz', 'Hz')})"
+        label = labels[key]
         if isinstance(value, dict):
             click.echo(f"{pad}{label}:")
             _echo_description(value, indent + 2)

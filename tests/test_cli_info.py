@@ -84,3 +84,11 @@ def test_synth_command_writes_what_the_python_api_writes(tmp_path, capsys):
 def test_synth_rejects_unknown_mode_with_exit_2(tmp_path, capsys):
     code, _, err = run_cli(["synth", tmp_path / "x", "--mode", "999x1"], capsys)
     assert code == 2 and "--mode" in err and not list(tmp_path.iterdir())
+
+
+def test_description_printer_aligns_labels_and_keeps_topic_names(capsys):
+    from m3ed_eval.cli import _echo_description
+
+    _echo_description({"pose_rate_hz": 100.0, "deskew": False, "topics": {"/os_node/lidar_packets": "PacketMsg"}})
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["pose rate (Hz): 100.0", "deskew:         no", "topics:", "  /os_node/lidar_packets: PacketMsg"]
