@@ -148,7 +148,7 @@ def test_bad_tables_raise_input_error_naming_the_source(defect, words, inverse):
     elif defect == "bottom_row":
         T[0, 3, 0] = 0.5
     elif defect == "ts_back":
-        ts[3] = ts[1]-1
+        ts[3] = ts[1] - 1
     elif defect == "ts_repeat":
         ts[3] = ts[2]
     elif defect == "ts_nan":
