@@ -1,0 +1,155 @@
+"""`apgame-eval run` end to end on a synthetic drive: outputs, determinism, the table, exit codes."""
+import csv
+import json
+import os
+
+import pytest
+
+import m3ed_eval
+from m3ed_eval import pipeline
+from m3ed_eval.cli import main
+from m3ed_eval.errors import InputError
+from m3ed_eval.report import steps_columns
+
+FAST = ["--rays", "256", "--max-range", "30"]
+SUMMARY_HEAD = ["dataset", "noise", "learner", "steps", "rays", "mae", "mae_view", "reduction_pct", "regret",
+                "clipped_pct", "skipped_scans", "complete"]
+
+
+def _main(args):
+    with pytest.raises(SystemExit) as info:
+        main(args)
+    return info.value.code
+
+
+def _read(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.fixture(scope="module")
+def two_runs(synth_sequence, tmp_path_factory):
+    data, _ = synth_sequence
+    outs = []
+    for k in range(2):
+        out = tmp_path_factory.mktemp(f"run{k}")
+        assert _main(["-q", "run", str(data), *FAST, "--out", str(out)]) == 0
+        outs.append(out)
+    return data, outs
+
+
+def test_run_writes_the_documented_files_and_columns(two_runs):
+    data, (out, _) = two_runs
+    assert {"steps.csv", "summary.csv", "timing.csv", "config.json"} <= {p.name for p in out.iterdir()}
+    with open(out / "steps.csv", newline="") as fh:
+        header = next(csv.reader(fh))
+    assert header == steps_columns(["baseline", "apg", "ogd"])
+    steps = _read(out / "steps.csv")
+    assert len(steps) == 3 * 20
+    for noise in ("none", "gaussian", "impulse"):
+        mine = [r for r in steps if r["noise"] == noise]
+        assert [int(r["step"]) for r in mine] == list(range(20))
+        assert [int(r["scan_index"]) for r in mine] == list(range(20))
+        assert all(int(r["n_rays"]) == 256 and int(r["n_points"]) > 0 for r in mine)
+    with open(out / "summary.csv", newline="") as fh:
+        head = next(csv.reader(fh))
+    assert head[: len(SUMMARY_HEAD)] == SUMMARY_HEAD and "rays_per_scan" in head and "seed" in head
+    summary = _read(out / "summary.csv")
+    keys = [(r["noise"], r["learner"]) for r in summary]
+    assert len(keys) == len(set(keys)) == 12
+    assert {k[1] for k in keys} == {"baseline", "apg", "ogd", "hindsight"}
+    assert all(r["complete"] == "true" and r["dataset"] == "town" and r["rays"] == str(20 * 256) for r in summary)
+    config = json.loads((out / "config.json").read_text())
+    assert config["version"] == m3ed_eval.__version__
+    assert config["parameters"]["rays"] == 256 and config["parameters"]["max_range"] == 30.0
+    files = {os.path.basename(f["path"]): f for f in config["input_files"]}
+    assert files[os.path.basename(data)]["size_bytes"] == os.path.getsize(data)
+    assert len(files[os.path.basename(data)]["metadata_sha256"]) == 64
+    timing = _read(out / "timing.csv")
+    assert sum(r["kind"] == "pass" for r in timing) == 3 and sum(r["kind"] == "step" for r in timing) == 60
+
+
+def test_apg_beats_baseline_on_view_error_under_every_noise(two_runs):
+    _, (out, _) = two_runs
+    summary = {(r["noise"], r["learner"]): r for r in _read(out / "summary.csv")}
+    for noise in ("none", "gaussian", "impulse"):
+        apg, base = summary[(noise, "apg")], summary[(noise, "baseline")]
+        assert float(apg["mae_view"]) < float(base["mae_view"])
+        # hindsight is the best fixed offset table on the per-ray loss: nothing fixed does better
+        assert float(summary[(noise, "hindsight")]["mae"]) <= float(base["mae"])
+        assert float(apg["regret"]) == pytest.approx(
+            (float(apg["mae"]) - float(summary[(noise, "hindsight")]["mae"])) * int(apg["rays"]), rel=1e-6)
+
+
+def test_second_run_is_byte_identical(two_runs):
+    _, (a, b) = two_runs
+    for name in ("steps.csv", "summary.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+
+
+def test_the_printed_table(synth_sequence, tmp_path, capsys):
+    data, _ = synth_sequence
+    assert _main(["-q", "run", str(data), "--rays", "64", "--max-range", "20", "--stop", "4", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert lines[1].split() == ["none", "gaussian", "impulse"]
+    labels = [ln.split("  ")[0] for ln in lines[2:7]]
+    assert labels == ["Baseline", "Ours (apg)", "OGD", "Hindsight (best fixed)", "Reduction, Ours vs Baseline (%)"]
+    summary = {(r["noise"], r["learner"]): r for r in _read(tmp_path / "summary.csv")}
+    printed = [float(v) for v in lines[2].split()[1:]]
+    assert printed == [round(float(summary[(n, "baseline")]["mae"]), 4) for n in ("none", "gaussian", "impulse")]
+
+
+def test_default_out_is_out_slash_dataset_name(synth_sequence, tmp_path, monkeypatch):
+    data, _ = synth_sequence
+    monkeypatch.chdir(tmp_path)
+    assert _main(["-q", "run", str(data), "--noise", "none", "--rays", "16", "--stop", "2"]) == 0
+    assert len(_read(tmp_path / "out" / "town" / "summary.csv")) == 4
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--noise", "none,salt"], "--noise"),
+        (["--learners", "apg,oracle"], "--learners"),
+        (["--rays", "0"], "--rays"),
+        (["--bins", "0"], "--bins"),
+        (["--beta", "0"], "--beta"),
+        (["--beta", "-0.5"], "--beta"),
+    ],
+)
+def test_bad_options_one_line_exit_2_nothing_written(synth_sequence, tmp_path, capsys, args, needle):
+    data, _ = synth_sequence
+    out = tmp_path / "out"
+    assert _main(["-q", "run", str(data), *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_unwritable_out_one_line_exit_2(synth_sequence, tmp_path, capsys):
+    data, _ = synth_sequence
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert _main(["-q", "run", str(data), "--out", str(blocker / "out")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "--out" in err
+    assert blocker.read_text() == "x"
+
+
+@pytest.mark.parametrize("exc,code", [(KeyboardInterrupt(), 130), (InputError("x.h5:/ouster/data[3]: bad packet"), 1)])
+def test_cut_short_runs_exit_130_or_1_and_mark_the_summary(synth_sequence, tmp_path, monkeypatch, capsys, exc, code):
+    data, _ = synth_sequence
+    original, calls = pipeline._Pass.window, {"n": 0}
+
+    def window(self, scans):
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise exc
+        return original(self, scans)
+
+    monkeypatch.setattr(pipeline._Pass, "window", window)
+    assert _main(["-q", "run", str(data), "--rays", "16", "--max-range", "15", "--out", str(tmp_path)]) == code
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert len(_read(tmp_path / "steps.csv")) == 2
+    assert {r["complete"] for r in _read(tmp_path / "summary.csv")} == {"false"}
