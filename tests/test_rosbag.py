@@ -684,6 +684,9 @@ def test_two_pose_candidates_and_no_pose(tmp_path, capsys):
     code, err = run_cli(["info", str(path)], capsys)
     assert_one_line_error(code, err, "several pose topics", "/gt", "/odom", "--pose-topic")
     assert len(list(RosbagDataset(path, pose_topic="/gt"))) == 1
+    for kw in ({"world_frame": "map"}, {"world_frame": "map", "pose_topic": "/gt"}):
+        with pytest.raises(InputError, match="--world-frame applies to TF poses only"):
+            RosbagDataset(path, **kw)
     lonely = tmp_path / "lonely.bag"
     with Bag(lonely, "ros1") as bag:
         bag.cloud("/points", T0_US, "os_sensor", cloud, LAYOUTS["t"][1])

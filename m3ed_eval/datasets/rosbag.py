@@ -1,7 +1,5 @@
-"""ROS 1 / ROS 2 bags (sqlite3, mcap) as a scan source: Ouster packets or PointCloud2, posed by
-Odometry, PoseStamped or TF; and the conversion of packet bags to M3ED files.
-
-Poses are read in a first pass (they are small); LiDAR messages are streamed one sweep at a time.
+"""ROS 1 / ROS 2 bags (sqlite3, mcap) as a scan source: Ouster packets or PointCloud2 posed by
+Odometry, PoseStamped or TF (poses read first, LiDAR streamed); and packet bags to M3ED files.
 """
 from __future__ import annotations
 
@@ -187,6 +185,7 @@ class RosbagDataset:
                     f"{self._listing((*POSE_TYPES, TF_TYPE)) or 'none'}"
                 )
             if entry["type"] in POSE_TYPES:
+                self._no_world_frame(f"--pose-topic {pose_topic} is {_short_type(entry['type'])}")
                 return self._pose_topic_table(reader, pose_topic)
             if entry["type"] == TF_TYPE:
                 return self._tf_table(reader, sorted({pose_topic} | static), static)
@@ -197,6 +196,7 @@ class RosbagDataset:
         candidates = sorted(t for t, e in self.topics.items() if e["type"] in POSE_TYPES)
         if tf_topics and (self.world_frame is not None or not candidates):
             return self._tf_table(reader, tf_topics, static)
+        self._no_world_frame("the bag has no TF topic")
         if not candidates:
             raise InputError(
                 f"{self.path}: no pose source: expected a nav_msgs/Odometry, geometry_msgs/PoseStamped or /tf topic, "
@@ -205,6 +205,10 @@ class RosbagDataset:
         if len(candidates) > 1:
             raise InputError(f"{self.path}: several pose topics: {self._listing(POSE_TYPES)}; choose one with --pose-topic")
         return self._pose_topic_table(reader, candidates[0])
+
+    def _no_world_frame(self, why: str) -> None:
+        if self.world_frame is not None:
+            raise InputError(f"{self.path}: --world-frame applies to TF poses only, but {why}")
 
     def _pose_topic_table(self, reader, topic: str) -> tuple[PoseTable, str]:
         msgtype = self.topics[topic]["type"]
