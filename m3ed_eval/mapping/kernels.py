@@ -333,6 +333,9 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
     cur_key = np.int64(EMPTY)
     cur_slot = np.int64(-1)
     max_steps = longest + 8
+    mask = table_keys.shape[0] - 1
+    bits = scan_bits.reshape(-1)
+    base = np.int64(0)
     for i in range(start, kinds.shape[0]):
         if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
             continue
@@ -342,25 +345,38 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
         if same:
             continue
         steps = 0
+        new_block = True
         while True:
-            # visit (kx, ky, kz): the origin voxel first, then every voxel the walk enters
-            bkey = pack_block(kx, ky, kz)
-            if bkey != cur_key:
-                slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
-                if slot < 0:
-                    counters[1] = nt
-                    return NEED_BLOCKS, i
-                cur_key = bkey
-                cur_slot = slot
-                if block_stamp[cur_slot] != scan_id:
-                    _clear_block_bits(cur_slot, block_stamp, scan_bits, scan_id)
+            # visit (kx, ky, kz): the origin voxel first, then every voxel the walk enters;
+            # the block can only change when the stepped axis wraps its 3 low bits
+            if new_block:
+                bkey = pack_block(kx, ky, kz)
+                if bkey != cur_key:
+                    slot = -1
+                    hs = _hash_slot(bkey, mask)
+                    while table_keys[hs] != EMPTY:
+                        if table_keys[hs] == bkey:
+                            slot = table_vals[hs]
+                            break
+                        hs = (hs + 1) & mask
+                    if slot < 0:   # a new block (rare): the slow path
+                        slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
+                    if slot < 0:
+                        counters[1] = nt
+                        return NEED_BLOCKS, i
+                    cur_key = bkey
+                    cur_slot = slot
+                    if block_stamp[cur_slot] != scan_id:
+                        _clear_block_bits(cur_slot, block_stamp, scan_bits, scan_id)
+                    base = cur_slot * (BLOCK_VOXELS // 64)
             loc = local_index(kx, ky, kz)
+            w = base + (loc >> 6)
             bit = np.int64(1) << (loc & 63)
-            if not (scan_bits[cur_slot, loc >> 6] & bit):
+            if not (bits[w] & bit):
                 if nt >= touched.shape[0]:
                     counters[1] = nt
                     return NEED_TOUCHED, i
-                scan_bits[cur_slot, loc >> 6] |= bit
+                bits[w] |= bit
                 touched[nt] = cur_slot * BLOCK_VOXELS + loc
                 nt += 1
             steps += 1
@@ -373,12 +389,15 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
             if dim == 0:
                 kx += sx
                 tmx += tdx
+                new_block = (kx & BLOCK_MASK) == (0 if sx > 0 else BLOCK_MASK)
             elif dim == 1:
                 ky += sy
                 tmy += tdy
+                new_block = (ky & BLOCK_MASK) == (0 if sy > 0 else BLOCK_MASK)
             else:
                 kz += sz
                 tmz += tdz
+                new_block = (kz & BLOCK_MASK) == (0 if sz > 0 else BLOCK_MASK)
             if kx == kex and ky == key_ and kz == kez:
                 break
             if min(tmx, min(tmy, tmz)) > length:
@@ -409,16 +428,15 @@ def new_entropy_cache():
     return np.full(ENTROPY_CACHE, np.nan, dtype=np.float32), np.zeros(ENTROPY_CACHE)
 
 
-@njit(cache=True, inline='always')
-def entropy_of(L, cache_l, cache_h):
-    """entropy_bits(probability_of(L)) through the memo; identical values either way."""
-    i = np.int64(abs(np.float64(L)) * 4099.37) & (ENTROPY_CACHE - 1)
-    if cache_l[i] == L:
-        return cache_h[i]
-    h = entropy_bits(probability_of(L))
-    cache_l[i] = L
-    cache_h[i] = h
-    return h
+@njit(cache=True)
+def memo_index(L):
+    """Slot of a float32 log-odds value in the entropy memo (direct-mapped).
+
+    Callers test cache_l[i] == L inline and otherwise fill the slot with
+    entropy_bits(probability_of(L)): the value is the same either way. (The test is written
+    out at each use because a call passing arrays costs more than the memo saves.)
+    """
+    return np.int64(abs(np.float64(L)) * 4099.37) & (ENTROPY_CACHE - 1)
 
 
 @njit(cache=True)
@@ -446,7 +464,11 @@ def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo
         loc = f - slot * BLOCK_VOXELS
         before = log_odds[slot, loc]
         if known[slot, loc]:
-            totals[2] -= entropy_of(before, cache_l, cache_h)
+            m = memo_index(before)
+            if cache_l[m] != before:
+                cache_l[m] = before
+                cache_h[m] = entropy_bits(probability_of(before))
+            totals[2] -= cache_h[m]
             if before > 0:
                 totals[1] -= 1.0
         else:
@@ -454,7 +476,11 @@ def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo
             known[slot, loc] = 1
         after = updated(before, hit if t < n_occupied else miss, lo, hi)
         log_odds[slot, loc] = after
-        totals[2] += entropy_of(after, cache_l, cache_h)
+        m = memo_index(after)
+        if cache_l[m] != after:
+            cache_l[m] = after
+            cache_h[m] = entropy_bits(probability_of(after))
+        totals[2] += cache_h[m]
         if after > 0:
             totals[1] += 1.0
 
@@ -496,15 +522,6 @@ def lookup_log_odds(points, inv_res, table_keys, table_vals, log_odds, known, ou
             out_known[i] = True
 
 
-@njit(cache=True, inline='always')
-def _voxel_state(table_keys, table_vals, log_odds, known, bkey, loc):
-    """(known, log_odds) of a voxel given its packed block key and local index."""
-    slot = find_block(table_keys, table_vals, bkey)
-    if slot < 0 or not known[slot, loc]:
-        return False, np.float32(0.0)
-    return True, log_odds[slot, loc]
-
-
 @njit(cache=True)
 def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds, known,
               hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets,
@@ -516,6 +533,7 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
     Rays with a non-finite or zero input, or leaving the key range, get gain 0 and |V| = 0.
     """
     mr32 = np.float32(max_range)
+    mask = table_keys.shape[0] - 1
     span = np.int64(np.ceil(max_range * inv_res)) + 2
     buf = np.empty((3 * span + 8, 3), dtype=np.int64)
     pos = 0
@@ -549,13 +567,35 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
             loc = local_index(ix, iy, iz)
             if bkey != cur_key:
                 cur_key = bkey
-                cur_slot = find_block(table_keys, table_vals, bkey)
+                cur_slot = -1
+                hs = _hash_slot(bkey, mask)
+                while table_keys[hs] != EMPTY:
+                    if table_keys[hs] == bkey:
+                        cur_slot = table_vals[hs]
+                        break
+                    hs = (hs + 1) & mask
             is_known = cur_slot >= 0 and known[cur_slot, loc] != 0
             L = log_odds[cur_slot, loc] if is_known else np.float32(0.0)
             o = probability_of(L) if is_known else 0.5
-            h = entropy_of(L, cache_l, cache_h) if is_known else 1.0
-            h_hit = entropy_of(updated(L, hit, lo, hi), cache_l, cache_h)
-            h_miss = entropy_of(updated(L, miss, lo, hi), cache_l, cache_h)
+            L_hit = updated(L, hit, lo, hi)
+            L_miss = updated(L, miss, lo, hi)
+            h = 1.0
+            h_hit = 0.0
+            h_miss = 0.0
+            for which in range(3):
+                v = L if which == 0 else (L_hit if which == 1 else L_miss)
+                if which == 0 and not is_known:
+                    continue
+                m = memo_index(v)
+                if cache_l[m] != v:
+                    cache_l[m] = v
+                    cache_h[m] = entropy_bits(probability_of(v))
+                if which == 0:
+                    h = cache_h[m]
+                elif which == 1:
+                    h_hit = cache_h[m]
+                else:
+                    h_miss = cache_h[m]
             r += prod_free * o * (miss_gain + h - h_hit)
             miss_gain += h - h_miss
             prod_free *= 1.0 - o
@@ -577,12 +617,31 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
 def realized_from_record(offsets, rec_block, rec_local, rec_h, table_keys, table_vals,
                          log_odds, known, out, cache_l, cache_h):
     """r*_j = sum over the recorded V_j of H(before) - H(now)."""
+    mask = table_keys.shape[0] - 1
+    cur_key = np.int64(EMPTY)
+    cur_slot = np.int64(-1)
     for j in range(offsets.shape[0] - 1):
         s = 0.0
         for t in range(offsets[j], offsets[j + 1]):
-            is_known, L = _voxel_state(table_keys, table_vals, log_odds, known,
-                                       rec_block[t], rec_local[t])
-            h_now = entropy_of(L, cache_l, cache_h) if is_known else 1.0
+            bkey = rec_block[t]
+            if bkey != cur_key:
+                cur_key = bkey
+                cur_slot = -1
+                hs = _hash_slot(bkey, mask)
+                while table_keys[hs] != EMPTY:
+                    if table_keys[hs] == bkey:
+                        cur_slot = table_vals[hs]
+                        break
+                    hs = (hs + 1) & mask
+            loc = rec_local[t]
+            h_now = 1.0
+            if cur_slot >= 0 and known[cur_slot, loc]:
+                L = log_odds[cur_slot, loc]
+                m = memo_index(L)
+                if cache_l[m] != L:
+                    cache_l[m] = L
+                    cache_h[m] = entropy_bits(probability_of(L))
+                h_now = cache_h[m]
             s += rec_h[t] - h_now
         out[j] = s
 
