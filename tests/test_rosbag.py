@@ -130,11 +130,12 @@ class Bag:
         self.write(topic, "sensor_msgs/msg/PointCloud2", t_us * 1000, msg)
 
 
-def strip_definitions(bag_dir: Path, msgtype: str) -> None:
-    """Make a ROS 2 bag look like one recorded without the definition of `msgtype`."""
+def strip_definitions(bag_dir: Path, *msgtypes: str) -> None:
+    """Make a ROS 2 bag look like one recorded without the definitions of `msgtypes`."""
     db = next(bag_dir.glob("*.db3"))
     with sqlite3.connect(db) as con:
-        con.execute("DELETE FROM message_definitions WHERE topic_type = ?", (msgtype,))
+        for msgtype in msgtypes:
+            con.execute("DELETE FROM message_definitions WHERE topic_type = ?", (msgtype,))
 
 
 def _mcap_record(op: int, body: bytes) -> bytes:
@@ -288,8 +289,8 @@ def assert_same_scans(got, want, atol=1e-9):
 def test_packet_bag_matches_hdf5(tmp_path, synth_seqs, version, profile, msgtype, pose_kind, strip):
     seq = synth_seqs[profile]
     path = write_packet_bag(bag_path(tmp_path, version), version, seq, profile, msgtype, pose_kind)
-    if strip:
-        strip_definitions(path, msgtype)
+    if strip:  # the metadata String keeps its definition: rosbags then reads none of the defaults
+        strip_definitions(path, msgtype, "nav_msgs/msg/Odometry" if pose_kind == "odometry" else "tf2_msgs/msg/TFMessage")
     ds = open_dataset(path)
     assert isinstance(ds, RosbagDataset)
     want = list(M3EDDataset(seq["data"]))
@@ -415,6 +416,11 @@ LAYOUTS = {
          "offsets": [0, 8, 16, 24, 32], "itemsize": 40},
         {"timestamp": FLOAT64, "x": FLOAT64, "y": FLOAT64, "z": FLOAT64, "intensity": UINT8},
     ),
+    "timestamp_ns": (  # livox_ros_driver2: float64 absolute nanoseconds
+        {"names": ["x", "y", "z", "intensity", "tag", "line", "timestamp"],
+         "formats": ["<f4", "<f4", "<f4", "<f4", "u1", "u1", "<f8"], "offsets": [0, 4, 8, 12, 16, 17, 18], "itemsize": 26},
+        {"x": FLOAT32, "y": FLOAT32, "z": FLOAT32, "intensity": FLOAT32, "tag": UINT8, "line": UINT8, "timestamp": FLOAT64},
+    ),
     "header": (
         {"names": ["z", "y", "x"], "formats": ["<f4", "<f4", "<f4"], "offsets": [8, 4, 0], "itemsize": 16},
         {"x": FLOAT32, "y": FLOAT32, "z": FLOAT32},
@@ -440,6 +446,9 @@ def make_cloud(convention, header_us, height, width, rng, per_pixel=False, t0_us
     elif convention == "timestamp":
         cloud["timestamp"] = (header_us + offset_us) * 1e-6
         t_us = cloud["timestamp"] * 1e6
+    elif convention == "timestamp_ns":
+        cloud["timestamp"] = np.rint((header_us + offset_us) * 1e3)
+        t_us = cloud["timestamp"] * 1e-3
     else:
         t_us = np.full((height, width), header_us)
     world = rng.uniform([-30, -30, -2], [30, 30, 8], size=(height, width, 3))
@@ -487,7 +496,7 @@ def write_cloud_bag(path, version, convention, shape, n_clouds=3, pose="pose_sta
     return path, truths
 
 
-@pytest.mark.parametrize("convention", ["t", "time", "timestamp", "header"])
+@pytest.mark.parametrize("convention", ["t", "time", "timestamp", "timestamp_ns", "header"])
 @pytest.mark.parametrize("shape", [(4, 64), (1, 300)], ids=["organised", "unorganised"])
 def test_pointcloud2_time_conventions(tmp_path, convention, shape):
     version = "ros2" if convention in ("t", "timestamp") else "ros1"
@@ -497,7 +506,7 @@ def test_pointcloud2_time_conventions(tmp_path, convention, shape):
     scans = list(ds)
     assert ds.skipped == {} and [s.index for s in scans] == [0, 1, 2]
     for scan, (valid, truth, t_us) in zip(scans, truths):
-        assert scan.extra["time_field"] == convention
+        assert scan.extra["time_field"] == convention.split("_")[0]
         if shape[0] > 1:
             assert scan.shape == shape
             np.testing.assert_array_equal(scan.valid, valid)
@@ -512,7 +521,7 @@ def test_pointcloud2_time_conventions(tmp_path, convention, shape):
         np.testing.assert_allclose(half.xyz[scan.valid], scan.xyz[scan.valid] * 0.5, rtol=1e-12)
 
 
-@pytest.mark.parametrize("convention", ["t", "timestamp"])
+@pytest.mark.parametrize("convention", ["t", "timestamp", "timestamp_ns"])
 def test_pointcloud2_at_ros_epoch_times(tmp_path, convention):
     """At real ROS stamps, times quantise to 0.25 us: points stay within 2e-5 m of the truth."""
     path, truths = write_cloud_bag(tmp_path / "epoch.bag", "ros1", convention, (1, 300), t0_us=EPOCH_US)

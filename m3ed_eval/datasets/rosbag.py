@@ -435,6 +435,7 @@ def convert_bag(bag_path, out_prefix, quiet: bool = True, **options) -> dict:
     packets_per_sweep = len(framer.expected_mids)
     total = ds.n_sweeps
     first_start_us = None
+    last_end_us = 0
     n_written = incomplete = 0
     with M3EDWriter(out_prefix, ds.metadata_text, info.packet_size, packets_per_sweep) as writer:
         bar = progress(ds.packet_sweeps(), total=total, desc="convert", quiet=quiet, unit="sweep")
@@ -443,14 +444,15 @@ def convert_bag(bag_path, out_prefix, quiet: bool = True, **options) -> dict:
                 if packets is None:
                     incomplete += 1
                     continue
-                if column_ts_us is None:  # no valid column: M3ED keeps such sweeps, times from none
-                    t0 = t1 = first_start_us or 0
+                if column_ts_us is None:  # no valid column: kept as M3ED does, at the previous end
+                    t0 = t1 = last_end_us
                 else:
                     t0 = int(math.floor(float(column_ts_us.min())))
                     t1 = int(math.ceil(float(column_ts_us.max())))
                 if first_start_us is None and column_ts_us is not None:
                     first_start_us = t0
                 writer.write_sweep(packets, t0, t1)
+                last_end_us = t1
                 n_written += 1
         finally:
             bar.close()

@@ -14,8 +14,11 @@ from .rosbag_io import stamp_us
 # sensor_msgs/PointField datatypes; PointCloud2 data is little-endian unless is_bigendian.
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 # Per-point time conventions in the order they are looked for: Ouster's uint32 ns offset `t`,
-# Velodyne's float32 s offset `time`, Hesai/Livox-style float64 absolute seconds `timestamp`.
+# Velodyne's float32 s offset `time`, Hesai/Livox-style float64 absolute `timestamp`.
 TIME_FIELDS = ("t", "time", "timestamp")
+# Absolute `timestamp` fields come in seconds (Hesai, most drivers) or nanoseconds (Livox):
+# the unit is the one that puts the cloud's median stamp closest to its header stamp.
+ABSOLUTE_UNITS_US = (1e6, 1e3, 1.0, 1e-3)  # s, ms, us, ns -> us
 # Organised clouds keep their grid when the points of each column share one time to this tolerance.
 COLUMN_TIME_TOL_US = 1.0
 
@@ -55,6 +58,9 @@ def _field_view(msg, field, where: str) -> np.ndarray:
 def parse_cloud(msg, where: str) -> CloudSweep:
     """Read x, y, z (float32/float64) and per-point times of one PointCloud2 message.
 
+    Times: `t` integer ns after the header stamp, `time` float s after it (may be negative),
+    `timestamp` absolute (s, ms, us or ns, whichever matches the header stamp), else the header.
+
     A point is valid when x, y, z and its time are finite and it is not at the origin (Ouster's
     organised clouds write (0, 0, 0) for no return). Unorganised clouds (height 1) keep only
     their valid points, each its own column. Organised clouds keep their height x width grid
@@ -89,7 +95,7 @@ def parse_cloud(msg, where: str) -> CloudSweep:
         elif time_field == "time":
             point_us = header_us + raw * 1e6
         else:
-            point_us = raw * 1e6
+            point_us = raw * _absolute_unit_us(raw, header_us)
     valid = np.all(np.isfinite(xyz), axis=-1) & np.isfinite(point_us) & np.any(xyz != 0, axis=-1)
     frame_id = msg.header.frame_id.lstrip("/")
     if height > 1 and _columns_share_time(point_us, valid):
@@ -100,6 +106,14 @@ def parse_cloud(msg, where: str) -> CloudSweep:
     flat_xyz = xyz.reshape(-1, 3)[keep][None]
     flat_us = point_us.reshape(-1)[keep]
     return CloudSweep(flat_xyz, np.ones(flat_us.shape, bool)[None], flat_us, header_us, frame_id, time_field, False)
+
+
+def _absolute_unit_us(raw: np.ndarray, header_us: float) -> float:
+    finite = raw[np.isfinite(raw) & (raw > 0)]
+    if header_us <= 0 or finite.size == 0:
+        return ABSOLUTE_UNITS_US[0]
+    median = float(np.median(finite))
+    return min(ABSOLUTE_UNITS_US, key=lambda unit: abs(np.log10(median * unit / header_us)))
 
 
 def _columns_share_time(point_us: np.ndarray, valid: np.ndarray) -> bool:

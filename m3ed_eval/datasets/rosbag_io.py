@@ -93,8 +93,6 @@ def open_bag(path: Path):
             warnings.simplefilter("ignore")
             reader = AnyReader([target], default_typestore=default_typestore())
             reader.open()
-    except InputError:
-        raise
     except errors as exc:
         raise InputError(f"{path}: not a readable ROS bag ({_short(exc)})") from exc
     try:
