@@ -260,6 +260,8 @@ def write_packet_bag(path, version, seq, profile, msgtype, pose_kind, drop=(), r
             else:
                 bag.tf("/tf", t_us, [("world", "os_sensor", M)])
         for s, sweep in enumerate(seq["packets"]):
+            t_ns = column_time_ns(sweep[0], profile) + shift_ns
+            bag.packet("/os_node/imu_packets", msgtype, t_ns, np.arange(48, dtype=np.uint8))  # same type, not LiDAR
             for p, packet in enumerate(sweep):
                 if (s, p) not in drop:
                     bag.packet(PACKET_TOPIC, msgtype, column_time_ns(packet, profile) + shift_ns, packet)
@@ -301,7 +303,7 @@ def test_packet_bag_matches_hdf5(tmp_path, synth_seqs, version, profile, msgtype
     assert_same_scans(got, want)
     d = ds.describe()
     assert d["lidar_topic"].startswith(PACKET_TOPIC) and d["sweeps"] == 4
-    assert set(d["topics"]) == {PACKET_TOPIC, METADATA_TOPIC, "/odom" if pose_kind == "odometry" else "/tf"}
+    assert set(d["topics"]) == {PACKET_TOPIC, METADATA_TOPIC, "/os_node/imu_packets", "/odom" if pose_kind == "odometry" else "/tf"}
 
 
 def test_packet_bag_mcap_storage(tmp_path, synth_seqs):

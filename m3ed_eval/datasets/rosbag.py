@@ -50,8 +50,9 @@ class RosbagDataset:
     `world_frame` (default: the root of the tree) to the LiDAR frame (the clouds'
     header.frame_id, `os_sensor` for packets). `extrinsic` (4x4, or a .npy / text file of 16
     numbers) places the sensor in the pose's child frame: T_world_sensor = T_world_child @ E.
-    Topic choice: with no lidar_topic / pose_topic the only topic of a suitable type is taken;
-    pose topics are preferred to TF unless world_frame is given.
+    Topic choice: with no lidar_topic / pose_topic the only topic of a suitable type is taken
+    (packet topics named *imu* are IMU packets, never LiDAR); pose topics are preferred to TF
+    unless world_frame is given.
 
     Packet sweeps (runs of one frame id) are numbered in bag order, incomplete ones included
     (they are skipped and counted); clouds by message order. `start`/`stop`/`step` select by that number; `len()` counts the selection
@@ -131,7 +132,11 @@ class RosbagDataset:
                     f"sensor_msgs/PointCloud2 or an Ouster PacketMsg"
                 )
             return lidar_topic
-        candidates = sorted(t for t, e in self.topics.items() if e["type"] in LIDAR_TYPES)
+        # Ouster drivers publish IMU packets with the same PacketMsg type (/os_node/imu_packets).
+        candidates = sorted(
+            t for t, e in self.topics.items()
+            if e["type"] in LIDAR_TYPES and not (e["type"] in PACKET_TYPES and "imu" in t.rsplit("/", 1)[-1])
+        )
         if not candidates:
             have = ", ".join(f"{t} ({_short_type(e['type'])})" for t, e in sorted(self.topics.items())) or "none"
             raise InputError(
