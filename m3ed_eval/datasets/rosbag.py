@@ -55,9 +55,10 @@ class RosbagDataset:
     unless world_frame is given.
 
     Packet sweeps (runs of one frame id) are numbered in bag order, incomplete ones included
-    (they are skipped and counted); clouds by message order. `start`/`stop`/`step` select by that number; `len()` counts the selection
-    (for packet bags after one pass over the packets without decoding them). Skips are counted
-    in `skipped`: "incomplete_sweep", "outside_pose_table", "no_valid_columns", "empty_cloud".
+    (they are skipped and counted); clouds by message order. `start`/`stop`/`step` select by
+    that number; `len()` counts the selection (for packet bags after one pass over the packets,
+    without decoding them). Skips are counted in `skipped`: "incomplete_sweep",
+    "outside_pose_table", "no_valid_columns", "empty_cloud".
     """
 
     def __init__(
@@ -176,6 +177,7 @@ class RosbagDataset:
         if self.pose_path is not None:
             from .m3ed import read_pose_table
 
+            self._no_world_frame(f"--poses {self.pose_path} is given")
             table = read_pose_table(self.pose_path)
             if self.extrinsic is not None:
                 table = PoseTable(table.ts_us, table.T @ self.extrinsic, source=table.source)
