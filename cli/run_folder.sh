@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Run `apgame-eval run` on every *_data.h5 in a folder, one output folder per sequence.
+# Keeps going past a failed sequence; exits 1 if any failed, 2 on bad arguments.
+set -euo pipefail
+
+usage() {
+    echo "usage: $(basename "$0") DIR OUT [RUN OPTIONS...]   (every DIR/*_data.h5 -> OUT/<sequence>/; options go to apgame-eval run)"
+}
+
+if [[ $# -ge 1 && ( "$1" == "-h" || "$1" == "--help" ) ]]; then
+    usage
+    exit 0
+fi
+if [[ $# -lt 2 ]]; then
+    usage >&2
+    exit 2
+fi
+dir=$1
+out=$2
+shift 2
+if [[ ! -d "$dir" ]]; then
+    echo "$(basename "$0"): $dir: not a folder" >&2
+    usage >&2
+    exit 2
+fi
+
+# APGAME_EVAL may hold a command with arguments (e.g. "python -m m3ed_eval.cli"), hence a word list.
+read -r -a apgame_eval <<< "${APGAME_EVAL:-apgame-eval}"
+if ! command -v "${apgame_eval[0]}" > /dev/null; then
+    echo "$(basename "$0"): ${apgame_eval[0]}: command not found (activate the virtualenv, or set APGAME_EVAL)" >&2
+    exit 2
+fi
+
+shopt -s nullglob
+files=("$dir"/*_data.h5)
+shopt -u nullglob
+if [[ ${#files[@]} -eq 0 ]]; then
+    echo "$(basename "$0"): $dir: no *_data.h5 file" >&2
+    exit 2
+fi
+
+mkdir -p "$out"
+failed=()
+ok=0
+for data in "${files[@]}"; do
+    name=$(basename "$data")
+    name=${name%_data.h5}
+    echo "== $name"
+    if "${apgame_eval[@]}" -q run "$data" --out "$out/$name" "$@"; then
+        ok=$((ok + 1))
+    else
+        status=$?
+        echo "$(basename "$0"): $name failed (exit $status)" >&2
+        failed+=("$name")
+    fi
+done
+
+echo "${#files[@]} sequences: $ok succeeded, ${#failed[@]} failed${failed[*]:+: ${failed[*]}}"
+if [[ ${#failed[@]} -gt 0 ]]; then
+    exit 1
+fi
