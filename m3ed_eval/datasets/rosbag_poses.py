@@ -4,13 +4,14 @@ Everything ends as a PoseTable of T_world_sensor, read in one pass before any Li
 """
 from __future__ import annotations
 
+from array import array
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from .poses import PoseTable, check_rigid, invert_rigid
+from .poses import PoseTable, check_rigid, invert_rigid, quaternion_to_matrix
 from .rosbag_io import ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE, iter_messages, pose_matrix, stamp_us
 
 # A pose that never changes is valid at any time; PoseTable needs two finite stamps around it.
@@ -79,7 +80,9 @@ class TfTree:
     def __init__(self, path: Path):
         self.path = path
         self.static: dict[tuple[str, str], np.ndarray] = {}
-        self.dynamic: dict[tuple[str, str], tuple[list, list]] = {}
+        # Per dynamic link a flat float64 buffer of (t_us, x, y, z, qw, qx, qy, qz) samples:
+        # 64 bytes a sample, as /tf of a long drive holds millions of transforms.
+        self.dynamic: dict[tuple[str, str], array] = {}
 
     @classmethod
     def read(cls, reader, path: Path, topics: list[str], static_topics: set[str]) -> "TfTree":
@@ -89,13 +92,12 @@ class TfTree:
                 parent, child = _frame(tf.header.frame_id), _frame(tf.child_frame_id)
                 if parent == child:
                     continue
-                T = pose_matrix(tf.transform.translation, tf.transform.rotation)
+                p, q = tf.transform.translation, tf.transform.rotation
                 if topic in static_topics:
-                    tree.static[(parent, child)] = T
+                    tree.static[(parent, child)] = pose_matrix(p, q)
                 else:
-                    ts, mats = tree.dynamic.setdefault((parent, child), ([], []))
-                    ts.append(stamp_us(tf.header.stamp))
-                    mats.append(T)
+                    samples = tree.dynamic.setdefault((parent, child), array("d"))
+                    samples.extend((stamp_us(tf.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z))
         return tree
 
     @property
@@ -138,6 +140,18 @@ class TfTree:
             links.append(link)
         return links[::-1]
 
+    def _link_samples(self, key: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
+        """Stamps (M,) and transforms (M, 4, 4) of one dynamic link."""
+        raw = np.frombuffer(self.dynamic[key], dtype=np.float64).reshape(-1, 8)
+        q = raw[:, 4:]
+        norm = np.linalg.norm(q, axis=1, keepdims=True)
+        T = np.zeros((len(raw), 4, 4))
+        T[:, 3, 3] = 1.0
+        # A zero quaternion is no rotation: NaN makes PoseTable reject it by index.
+        T[:, :3, :3] = quaternion_to_matrix(np.divide(q, norm, out=np.full_like(q, np.nan), where=norm > 0))
+        T[:, :3, 3] = raw[:, 1:4]
+        return raw[:, 0].copy(), T
+
     def chain(self, world: str, target: str) -> tuple[np.ndarray, np.ndarray]:
         """T_world_target (M, 4, 4) at times ts_us (M,).
 
@@ -151,11 +165,12 @@ class TfTree:
         constant: dict[tuple[str, str], np.ndarray] = {}
         for parent, child, _ in links:
             key = (parent, child)
-            if key in self.dynamic and len(set(self.dynamic[key][0])) >= 2:
-                ts, mats = self.dynamic[key]
-                tables[key] = table_from_samples(ts, mats, None, f"{self.path}: TF {parent} -> {child}")
-            elif key in self.dynamic:
-                constant[key] = self.dynamic[key][1][-1]
+            if key in self.dynamic:
+                ts, mats = self._link_samples(key)
+                if len(np.unique(ts)) >= 2:
+                    tables[key] = table_from_samples(ts, mats, None, f"{self.path}: TF {parent} -> {child}")
+                else:
+                    constant[key] = mats[-1]
             else:
                 constant[key] = self.static[key]
         if tables:
