@@ -31,7 +31,7 @@ CYL_COLS = 5
 # --------------------------------------------------------------------------- ray casting kernels
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _slab(p, q, lo, hi, t_near, t_far):
     """Clip the ray parameter interval [t_near, t_far] to one slab lo <= p + t q <= hi."""
     if abs(q) < 1e-15:
@@ -45,7 +45,7 @@ def _slab(p, q, lo, hi, t_near, t_far):
     return max(t_near, t1), min(t_far, t2)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ray_box(ox, oy, oz, dx, dy, dz, box, t_rel_s):
     """Entry distance of a ray into a yawed box moving at constant velocity, or inf."""
     cx = box[0] + box[8] * t_rel_s
@@ -64,7 +64,7 @@ def _ray_box(ox, oy, oz, dx, dy, dz, box, t_rel_s):
     return t_near
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ray_cylinder(ox, oy, oz, dx, dy, dz, cyl):
     """First hit of a ray on a vertical capped cylinder (side or caps), or inf."""
     cx, cy, r, z0, z1 = cyl[0], cyl[1], cyl[2], cyl[3], cyl[4]
@@ -93,38 +93,69 @@ def _ray_cylinder(ox, oy, oz, dx, dy, dz, cyl):
     return best
 
 
-@njit(cache=True)
-def cast_rays(origins, dirs, t_rel_s, boxes, cylinders, ground_z):
-    """Distance along each unit ray (N, 3) to the first surface, inf if none, and its primitive.
+@njit(cache=True, inline="always")
+def _cannot_beat(ox, oy, dx, dy, cx, cy, radius, best):
+    """True when a primitive inside the vertical cylinder (cx, cy, radius) cannot be hit before
+    distance `best`: it lies wholly behind the ray in plan view, or farther than `best`."""
+    wx = cx - ox
+    wy = cy - oy
+    if wx * dx + wy * dy < -radius:  # |(dx, dy)| <= 1, so this only drops circles truly behind
+        return True
+    reach = best + radius
+    return wx * wx + wy * wy > reach * reach
 
-    Primitive ids: 0 ground, 1 + k box k, 1 + n_boxes + k cylinder k, -1 nothing.
+
+@njit(cache=True)
+def cast_rays(origins, dirs, t_rel_s, boxes, cylinders, ground_z, max_t):
+    """Distance along each unit ray (N, 3) to the first surface within max_t, and its primitive.
+
+    inf and id -1 when nothing is hit within max_t. Primitive ids: 0 ground, 1 + k box k,
+    1 + n_boxes + k cylinder k.
     """
     n = origins.shape[0]
     t_hit = np.full(n, np.inf)
     prim = np.full(n, -1, dtype=np.int64)
     nb = boxes.shape[0]
+    z_top = ground_z
+    box_radius = np.empty(nb)
+    for k in range(nb):
+        z_top = max(z_top, boxes[k, 5])
+        box_radius[k] = np.hypot(boxes[k, 2], boxes[k, 3])
+    for k in range(cylinders.shape[0]):
+        z_top = max(z_top, cylinders[k, 4])
     for i in range(n):
         ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
         dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
         best = np.inf
         best_id = -1
+        # Nothing lies beyond max_t, nor above the tallest primitive: cull against that bound.
+        limit = max_t
+        if dz > 1e-15 and oz <= z_top:
+            limit = min(limit, (z_top - oz) / dz)
         if dz < -1e-15:
             t = (ground_z - oz) / dz
             if t > RAY_EPS_M:
                 best = t
                 best_id = 0
+        t_rel = t_rel_s[i]
         for k in range(nb):
-            t = _ray_box(ox, oy, oz, dx, dy, dz, boxes[k], t_rel_s[i])
+            cx, cy = boxes[k, 0] + boxes[k, 8] * t_rel, boxes[k, 1] + boxes[k, 9] * t_rel
+            if _cannot_beat(ox, oy, dx, dy, cx, cy, box_radius[k], min(best, limit)):
+                continue
+            t = _ray_box(ox, oy, oz, dx, dy, dz, boxes[k], t_rel)
             if t < best:
                 best = t
                 best_id = 1 + k
         for k in range(cylinders.shape[0]):
+            if _cannot_beat(ox, oy, dx, dy, cylinders[k, 0], cylinders[k, 1], cylinders[k, 2], min(best, limit)):
+                continue
             t = _ray_cylinder(ox, oy, oz, dx, dy, dz, cylinders[k])
             if t < best:
                 best = t
                 best_id = 1 + nb + k
-        t_hit[i] = best
-        prim[i] = best_id
+        if best <= max_t:
+            t_hit[i] = best
+            prim[i] = best_id
     return t_hit, prim
 
 
@@ -208,8 +239,9 @@ class Scene:
     def n_primitives(self) -> int:
         return 1 + len(self.boxes) + len(self.cylinders)
 
-    def cast(self, origins_ground, dirs_ground, t_us) -> tuple[np.ndarray, np.ndarray]:
-        """Ray cast in the ground frame: (distance (N,), primitive id (N,)), inf / -1 for none."""
+    def cast(self, origins_ground, dirs_ground, t_us, max_range_m: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """Ray cast in the ground frame: (distance (N,), primitive id (N,)); inf / -1 when
+        nothing is hit within max_range_m. Moving boxes sit where they are at t_us (N,)."""
         t_rel_s = (np.broadcast_to(np.asarray(t_us, dtype=np.float64), (len(origins_ground),)) - self.t_ref_us) * 1e-6
         return cast_rays(
             np.ascontiguousarray(origins_ground, dtype=np.float64),
@@ -218,6 +250,7 @@ class Scene:
             self.boxes,
             self.cylinders,
             self.ground_z,
+            float(max_range_m),
         )
 
     def distance_to_surface(self, points_world, t_us=None) -> np.ndarray:
@@ -415,10 +448,10 @@ def simulate_sweep(spec: SynthSpec, scene: Scene, info, index: int, lut=None):
     col_ns = start_us * 1000 + (np.arange(w, dtype=np.int64) * SWEEP_PERIOD_US * 1000) // w
     col_us = col_ns * 1e-3
     T = spec.trajectory().T_ground_sensor(col_us)
-    R, p = T[:, :3, :3], T[:, :3, 3]
-    origins = np.einsum("wij,hwj->hwi", R, offset) + p[None]
-    dirs = np.einsum("wij,hwj->hwi", R, direction)
-    t_hit, prim = scene.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3), np.broadcast_to(col_us, (h, w)).reshape(-1))
+    Rt = np.swapaxes(T[:, :3, :3], 1, 2)[None]  # row vectors times R^T, column by column
+    origins = (offset[:, :, None, :] @ Rt)[:, :, 0, :] + T[None, :, :3, 3]
+    dirs = (direction[:, :, None, :] @ Rt)[:, :, 0, :]
+    t_hit, prim = scene.cast(origins.reshape(-1, 3), dirs.reshape(-1, 3), np.broadcast_to(col_us, (h, w)).reshape(-1), spec.max_range_m)
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, index, 0xD50]))
     hit = (t_hit <= spec.max_range_m) & (rng.random(t_hit.shape) >= spec.dropout)
     range_mm = np.where(hit, np.rint(np.where(hit, t_hit, 0.0) * 1000.0), 0).astype(np.uint32).reshape(h, w)
