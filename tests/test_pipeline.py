@@ -260,3 +260,29 @@ def test_config_normalises_names_and_always_scores_baseline():
     cfg = RunConfig(noise="impulse, none,impulse", learners="apg").validated()
     assert cfg.noise == ("impulse", "none")
     assert cfg.online_learners == ("baseline", "apg") and cfg.with_hindsight
+
+
+def test_no_return_rays_are_the_beams_without_a_return_in_valid_columns():
+    scan = _hand_scan()
+    scan.range_m[1, 2] = scan.range_m[2, 5] = scan.range_m[3, 7] = 0.0
+    scan.range_m[0, 1] = 0.0  # no beam model there: not a ray
+    origins, dirs = pipeline._no_return_rays(scan)
+    expect = [(1, 2), (2, 5), (3, 7)]
+    assert len(dirs) == 3
+    for (i, j), o, d in zip(expect, origins, dirs):
+        T = scan.column_poses[j]
+        np.testing.assert_allclose(o, T[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(d, T[:3, :3] @ scan.lut_direction[i, j], atol=1e-12)
+    scan.extra = {"column_valid": np.arange(8) != 5}
+    assert len(pipeline._no_return_rays(scan)[1]) == 2
+
+
+def test_no_return_free_clears_more_space(small_sequence, tmp_path):
+    data, _ = small_sequence
+    known = {}
+    for flag in (False, True):
+        out = tmp_path / str(flag)
+        run_evaluation(data, RunConfig(noise=("none",), rays=16, max_range=15.0, no_return_free=flag, stop=3), out,
+                       quiet=True, warn=lambda m: None)
+        known[flag] = [int(r["known_voxels"]) for r in _read(out / "steps.csv")]
+    assert all(b > a for a, b in zip(known[False], known[True]))
