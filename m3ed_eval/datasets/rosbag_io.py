@@ -10,10 +10,7 @@ import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import InputError
-from .poses import quaternion_to_matrix
 
 PACKET_MSGDEF = "uint8[] buf\n"
 PACKET_TYPES = ("ouster_ros/msg/PacketMsg", "ouster_sensor_msgs/msg/PacketMsg")
@@ -179,14 +176,3 @@ def topic_table(reader) -> dict[str, dict]:
 def stamp_us(stamp) -> float:
     """A ROS time (sec, nanosec) in microseconds."""
     return stamp.sec * 1e6 + stamp.nanosec * 1e-3
-
-
-def pose_matrix(position, orientation) -> np.ndarray:
-    """4x4 rigid transform from a ROS position / translation and an (x, y, z, w) quaternion."""
-    q = np.array([orientation.w, orientation.x, orientation.y, orientation.z], dtype=np.float64)
-    norm = np.linalg.norm(q)
-    T = np.eye(4)
-    # A zero quaternion is no rotation at all: NaN makes PoseTable reject it by index.
-    T[:3, :3] = quaternion_to_matrix(q / norm) if norm > 0 else np.nan
-    T[:3, 3] = (position.x, position.y, position.z)
-    return T

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from .poses import PoseTable, check_rigid, invert_rigid, quaternion_to_matrix
-from .rosbag_io import ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE, iter_messages, pose_matrix, stamp_us
+from .rosbag_io import ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE, iter_messages, stamp_us
 
 # A pose that never changes is valid at any time; PoseTable needs two finite stamps around it.
 CONSTANT_SPAN_US = 1e18
@@ -62,12 +62,26 @@ def table_from_samples(ts_us, T, extrinsic: np.ndarray | None, source: str) -> P
 
 def read_pose_topic(reader, path: Path, topic: str, msgtype: str, extrinsic) -> PoseTable:
     """T_world_sensor from nav_msgs/Odometry, PoseStamped or PoseWithCovarianceStamped."""
-    ts, mats = [], []
+    samples = array("d")
     for _, _, _, msg in iter_messages(reader, path, [topic]):
         pose = msg.pose.pose if msgtype in (ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE) else msg.pose
-        ts.append(stamp_us(msg.header.stamp))
-        mats.append(pose_matrix(pose.position, pose.orientation))
-    return table_from_samples(ts, mats, extrinsic, f"{path}:{topic}")
+        p, q = pose.position, pose.orientation
+        samples.extend((stamp_us(msg.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z))
+    ts_us, T = samples_to_poses(samples)
+    return table_from_samples(ts_us, T, extrinsic, f"{path}:{topic}")
+
+
+def samples_to_poses(samples: array) -> tuple[np.ndarray, np.ndarray]:
+    """A flat buffer of (t_us, x, y, z, qw, qx, qy, qz) samples to stamps (M,) and (M, 4, 4)."""
+    raw = np.frombuffer(samples, dtype=np.float64).reshape(-1, 8) if len(samples) else np.zeros((0, 8))
+    q = raw[:, 4:]
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    T = np.zeros((len(raw), 4, 4))
+    T[:, 3, 3] = 1.0
+    # A zero quaternion is no rotation: NaN makes PoseTable reject it by index.
+    T[:, :3, :3] = quaternion_to_matrix(np.divide(q, norm, out=np.full_like(q, np.nan), where=norm > 0))
+    T[:, :3, 3] = raw[:, 1:4]
+    return raw[:, 0].copy(), T
 
 
 def _frame(name: str) -> str:
@@ -93,11 +107,11 @@ class TfTree:
                 if parent == child:
                     continue
                 p, q = tf.transform.translation, tf.transform.rotation
+                sample = (stamp_us(tf.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z)
                 if topic in static_topics:
-                    tree.static[(parent, child)] = pose_matrix(p, q)
+                    tree.static[(parent, child)] = samples_to_poses(array("d", sample))[1][0]
                 else:
-                    samples = tree.dynamic.setdefault((parent, child), array("d"))
-                    samples.extend((stamp_us(tf.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z))
+                    tree.dynamic.setdefault((parent, child), array("d")).extend(sample)
         return tree
 
     @property
@@ -140,18 +154,6 @@ class TfTree:
             links.append(link)
         return links[::-1]
 
-    def _link_samples(self, key: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
-        """Stamps (M,) and transforms (M, 4, 4) of one dynamic link."""
-        raw = np.frombuffer(self.dynamic[key], dtype=np.float64).reshape(-1, 8)
-        q = raw[:, 4:]
-        norm = np.linalg.norm(q, axis=1, keepdims=True)
-        T = np.zeros((len(raw), 4, 4))
-        T[:, 3, 3] = 1.0
-        # A zero quaternion is no rotation: NaN makes PoseTable reject it by index.
-        T[:, :3, :3] = quaternion_to_matrix(np.divide(q, norm, out=np.full_like(q, np.nan), where=norm > 0))
-        T[:, :3, 3] = raw[:, 1:4]
-        return raw[:, 0].copy(), T
-
     def chain(self, world: str, target: str) -> tuple[np.ndarray, np.ndarray]:
         """T_world_target (M, 4, 4) at times ts_us (M,).
 
@@ -166,7 +168,7 @@ class TfTree:
         for parent, child, _ in links:
             key = (parent, child)
             if key in self.dynamic:
-                ts, mats = self._link_samples(key)
+                ts, mats = samples_to_poses(self.dynamic[key])
                 if len(np.unique(ts)) >= 2:
                     tables[key] = table_from_samples(ts, mats, None, f"{self.path}: TF {parent} -> {child}")
                 else:
