@@ -205,3 +205,49 @@ def test_bad_options_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="--profile"):
         synthesize(tmp_path / "x", scans=1, profile="DUAL")
     assert not list(tmp_path.iterdir())
+
+
+def sphere_trace(scene, origins, dirs, t_us, max_t, eps=1e-6, steps=4000):
+    """First-hit distances by sphere tracing the scene's distance function (inf for none).
+
+    The unsigned distance to the nearest surface is a safe step, so this never skips a surface.
+    """
+    t = np.zeros(len(origins))
+    done = np.zeros(len(origins), bool)
+    hit = np.zeros(len(origins), bool)
+    T_world_ground = invert_rigid(scene.T_ground_world)
+    for _ in range(steps):
+        active = ~done
+        if not active.any():
+            break
+        p_ground = origins[active] + t[active, None] * dirs[active]
+        p_world = p_ground @ T_world_ground[:3, :3].T + T_world_ground[:3, 3]
+        d = scene.distance_to_surface(p_world, t_us)
+        idx = np.nonzero(active)[0]
+        landed = d < eps
+        hit[idx[landed]] = True
+        t[idx[~landed]] += d[~landed]
+        done[idx] = landed | (t[idx] > max_t)
+    return np.where(hit, t, np.inf)
+
+
+def test_ray_caster_finds_the_first_surface_like_sphere_tracing():
+    spec = SynthSpec(scans=60, seed=2)
+    scene = spec.build_scene()
+    rng = np.random.default_rng(0)
+    n = 3000
+    t_us = spec.t0_us + 2.5e6
+    pose = spec.trajectory().T_ground_sensor([t_us])[0]
+    origins = np.repeat(pose[None, :3, 3], n, 0) + rng.normal(scale=0.05, size=(n, 3))
+    azimuth = rng.uniform(0, 2 * np.pi, n)
+    elevation = np.deg2rad(rng.uniform(-25, 20, n))
+    dirs = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], 1)
+    max_t = 60.0
+    cast_t, prim = scene.cast(origins, dirs, np.full(n, t_us), max_range_m=max_t)
+    traced = sphere_trace(scene, origins, dirs, t_us, max_t)
+    assert np.isfinite(cast_t).mean() > 0.5 and len(np.unique(prim)) > 10
+    both = np.isfinite(cast_t) & np.isfinite(traced)
+    agree = np.isfinite(cast_t) == np.isfinite(traced)
+    agree[both] = np.abs(cast_t[both] - traced[both]) < 2e-3
+    # Rays grazing an edge within eps may disagree; anything more means a wrong first surface.
+    assert agree.mean() > 0.995, np.nonzero(~agree)[0][:10]
