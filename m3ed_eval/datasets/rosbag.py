@@ -422,8 +422,8 @@ def convert_bag(bag_path, out_prefix, quiet: bool = True, **options) -> dict:
 
     Every complete sweep is written in bag order (incomplete ones are dropped and counted, so
     the file's sweep i is the bag's i-th complete sweep; packets as in the bag, M3ED's trailing
-    byte added by the writer), with ts_start / ts_end = the floor / ceiling of its first / last column time in us,
-    the same column times RosbagDataset uses. The pose file holds the bag's pose table (its
+    byte added by the writer), with ts_start / ts_end = the floor / ceiling of its first / last
+    column time in us, the same column times RosbagDataset uses. The pose file holds the bag's pose table (its
     own stamps) re-expressed in the frame L0 of the sensor at the first sweep's start
     (clamped into the pose table): Ln_T_L0 = inv(T_world_L0^-1 @ T_world_sensor), so that
     the M3ED reader's world is L0 and T_world_sensor(bag) = T_world_L0 @ T_L0_sensor(file).
