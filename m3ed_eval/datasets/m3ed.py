@@ -131,6 +131,8 @@ class M3EDDataset:
             raise InputError(f"{path}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
         self.indices = range(self.n_sweeps)[slice(int(start or 0), None if stop is None else int(stop), int(step))]
         if not self.pose_path.exists():
+            if pose_path is not None:
+                raise InputError(f"{self.pose_path}: no such pose file (given with --poses for {path})")
             raise InputError(
                 f"{path}: pose file not found (tried {self.pose_path}); pass --poses to name the <seq>_pose_gt.h5 file"
             )
