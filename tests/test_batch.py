@@ -1,0 +1,395 @@
+"""Tests of `apgame-eval batch` (manifests, jobs, aggregation, failures, resume) and the cli/ scripts.
+
+Two tiny synthetic sequences (512x10, 6 scans, 64 rays, 20 m) keep the real batches to seconds.
+"""
+from __future__ import annotations
+
+import csv
+import importlib.util
+import math
+import os
+import random
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from m3ed_eval.batch import load_manifest, mean_std
+from m3ed_eval.cli import main
+from m3ed_eval.datasets.synth import synthesize
+from m3ed_eval.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = REPO / "cli"
+TINY = "rays = 64\nmax_range = 20.0\n"
+DETERMINISTIC_OUTPUTS = ("steps.csv", "summary.csv", "config.json")
+
+
+def cli(argv, capsys):
+    """Run the console entry point in this process; (exit code, stdout, stderr)."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["-q", *argv])
+    captured = capsys.readouterr()
+    return exit_info.value.code, captured.out, captured.err
+
+
+@pytest.fixture(scope="module")
+def sequences(tmp_path_factory):
+    """A folder with seqs/alpha_data.h5 and seqs/beta_data.h5 (+ pose files), distinct scenes."""
+    root = tmp_path_factory.mktemp("batch")
+    (root / "seqs").mkdir()
+    for name, seed in (("alpha", 1), ("beta", 2)):
+        synthesize(root / "seqs" / name, scans=6, mode="512x10", seed=seed)
+    return root
+
+
+def write_manifest(folder: Path, text: str, name: str = "manifest.toml") -> Path:
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ---------------------------------------------------------------- manifests
+
+
+def test_manifest_globs_defaults_and_overrides(sequences):
+    manifest = write_manifest(sequences, f"""
+[defaults]
+{TINY}noise = ["none", "impulse"]
+seeds = [0, 1]
+learners = ["baseline", "apg"]
+
+[[sequence]]
+data = "seqs/a*_data.h5"
+
+[[sequence]]
+data = "seqs/beta_data.h5"
+name = "b"
+max_range = 15
+noise = "gaussian"
+seeds = [3]
+poses = "seqs/beta_pose_gt.h5"
+""")
+    man = load_manifest(manifest)
+    assert [s.name for s in man.sequences] == ["alpha", "b"]
+    alpha, beta = man.sequences
+    assert Path(alpha.data_path) == sequences / "seqs" / "alpha_data.h5"
+    assert (alpha.config.rays, alpha.config.max_range, alpha.config.noise, alpha.seeds) == (64, 20.0, ("none", "impulse"), (0, 1))
+    assert alpha.config.learners == ("baseline", "apg") and alpha.config.poses is None
+    assert (beta.config.rays, beta.config.max_range, beta.config.noise, beta.seeds) == (64, 15.0, ("gaussian",), (3,))
+    assert Path(beta.config.poses) == sequences / "seqs" / "beta_pose_gt.h5"
+
+    jobs = man.jobs(sequences / "out")
+    assert [(j.sequence, j.noise, j.seed) for j in jobs] == [
+        ("alpha", "none", 0), ("alpha", "none", 1), ("alpha", "impulse", 0), ("alpha", "impulse", 1), ("b", "gaussian", 3),
+    ]
+    for job in jobs:
+        assert Path(job.out_dir) == sequences / "out" / job.sequence / job.noise / f"seed{job.seed}"
+        assert job.config.noise == (job.noise,) and job.config.seed == job.seed
+
+
+def test_glob_over_several_files_and_single_seed_key(sequences):
+    man = load_manifest(write_manifest(sequences, '[defaults]\nseed = 4\n[[sequence]]\ndata = "seqs/*_data.h5"\n'))
+    assert [(s.name, s.seeds) for s in man.sequences] == [("alpha", (4,)), ("beta", (4,))]
+    assert man.sequences[0].config.noise == ("none", "gaussian", "impulse")  # run's default
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('[defaults]\nrayz = 64\n[[sequence]]\ndata = "seqs/alpha_data.h5"\n', ["'rayz'", "[defaults]"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nmax-range = 3.0\n', ["'max-range'", "[[sequence]] #1"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\n[[sequence]]\ndata = "seqs/beta_data.h5"\nout = "x"\n', ["'out'", "[[sequence]] #2"]),
+    ('[default]\nrays = 64\n[[sequence]]\ndata = "seqs/alpha_data.h5"\n', ["'default'"]),
+    ('[[sequence]]\ndata = "nowhere/*_data.h5"\n', ["nowhere/*_data.h5", "matches no file"]),
+    ('[[sequence]]\ndata = "seqs/gamma_data.h5"\n', ["seqs/gamma_data.h5", "no such file"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nrays = "many"\n', ["rays", "an integer"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nrays = 0\n', ["--rays 0", "[[sequence]] #1"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nnoise = ["none", "pink"]\n', ["pink"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nseeds = [0, -1]\n', ["seeds"]),
+    ('[[sequence]]\ndata = "seqs/*_data.h5"\nname = "both"\n', ["name", "2 files"]),
+    ('[[sequence]]\ndata = "seqs/alpha_data.h5"\n[[sequence]]\ndata = "seqs/a*_data.h5"\n', ["'alpha'", "already used"]),
+    ('[defaults]\nrays = 64\n', ["[[sequence]]"]),
+    ('[defaults\nrays = 64\n', ["not valid TOML"]),
+])
+def test_bad_manifest_exits_2_with_one_line(sequences, tmp_path, capsys, text, expected):
+    manifest = write_manifest(sequences, text, name="bad.toml")
+    code, _, err = cli(["batch", str(manifest), "--out", str(tmp_path / "out")], capsys)
+    assert code == 2
+    line = err.strip()
+    assert "\n" not in line and "Traceback" not in line
+    assert str(manifest) in line
+    for fragment in expected:
+        assert fragment in line
+    assert not (tmp_path / "out").exists()  # nothing runs, nothing is written
+
+
+def test_missing_manifest_is_input_error(tmp_path):
+    with pytest.raises(InputError, match="no such manifest"):
+        load_manifest(tmp_path / "absent.toml")
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def test_mean_std_against_statistics_module():
+    rng = random.Random(7)
+    for n in (2, 3, 5, 11):
+        values = [rng.uniform(-50, 50) for _ in range(n)]
+        mean, std = mean_std(values)
+        assert mean == pytest.approx(statistics.mean(values), rel=1e-12, abs=1e-12)
+        assert std == pytest.approx(statistics.stdev(values), rel=1e-12)
+    assert mean_std([2.5]) == (2.5, None)
+    assert mean_std([]) == (None, None)
+
+
+# ---------------------------------------------------------------- a real batch
+
+
+@pytest.fixture(scope="module")
+def batch_run(sequences):
+    """Both sequences x (none, impulse) x seeds (0, 1), run in-process."""
+    manifest = write_manifest(sequences, f"""
+[defaults]
+{TINY}noise = ["none", "impulse"]
+seeds = [0, 1]
+
+[[sequence]]
+data = "seqs/*_data.h5"
+""", name="batch.toml")
+    out = sequences / "batch_out"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["-q", "batch", str(manifest), "--out", str(out)])
+    assert exit_info.value.code == 0
+    return manifest, out
+
+
+def test_batch_layout(batch_run):
+    _, out = batch_run
+    job_dirs = sorted(str(p.parent.relative_to(out)) for p in out.glob("*/*/*/summary.csv"))
+    assert job_dirs == sorted(f"{s}/{n}/seed{k}" for s in ("alpha", "beta") for n in ("none", "impulse") for k in (0, 1))
+    for job_dir in job_dirs:
+        for name in DETERMINISTIC_OUTPUTS + ("timing.csv",):
+            assert (out / job_dir / name).is_file()
+        rows = read_csv(out / job_dir / "summary.csv")
+        noise, seed = job_dir.split("/")[1], int(job_dir.split("/")[2][4:])
+        assert {r["noise"] for r in rows} == {noise} and {r["seed"] for r in rows} == {str(seed)}
+        assert all(r["complete"] == "true" for r in rows)
+    assert read_csv(out / "failures.csv") == []
+    assert (out / "failures.csv").read_text().startswith("sequence,noise,seed,exit_kind")
+
+
+def test_batch_summary_statistics_from_job_summaries(batch_run):
+    _, out = batch_run
+    rows = read_csv(out / "batch_summary.csv")
+    expected_keys = []
+    for seq in ("alpha", "beta"):
+        for noise in ("none", "impulse"):
+            per_seed = [read_csv(out / seq / noise / f"seed{k}" / "summary.csv") for k in (0, 1)]
+            for learner in [r["learner"] for r in per_seed[0]]:
+                expected_keys.append((seq, noise, learner))
+    assert [(r["sequence"], r["noise"], r["learner"]) for r in rows] == expected_keys
+    assert {"baseline", "apg", "ogd", "hindsight"} <= {r["learner"] for r in rows}
+
+    for row in rows:
+        seed_rows = [
+            next(r for r in read_csv(out / row["sequence"] / row["noise"] / f"seed{k}" / "summary.csv")
+                 if r["learner"] == row["learner"])
+            for k in (0, 1)
+        ]
+        assert row["count"] == "2" and row["seeds"] == "0 1"
+        for metric in ("mae", "mae_view", "reduction_pct", "regret"):
+            values = [float(r[metric]) for r in seed_rows if r[metric] != ""]
+            if not values:
+                assert row[f"{metric}_mean"] == "" and row[f"{metric}_std"] == ""
+                continue
+            assert float(row[f"{metric}_mean"]) == pytest.approx(statistics.mean(values), rel=1e-12, abs=1e-12)
+            assert float(row[f"{metric}_std"]) == pytest.approx(statistics.stdev(values), rel=1e-9, abs=1e-12)
+        assert (row["regret_mean"] != "") == (row["learner"] == "apg")
+    # the two seeds really differ (different ray samples and noise), so std is informative
+    assert any(float(r["mae_std"]) > 0 for r in rows if r["learner"] == "baseline")
+
+
+def test_job_outputs_byte_identical_to_direct_run(batch_run, tmp_path, capsys):
+    _, out = batch_run
+    job = out / "alpha" / "impulse" / "seed1"
+    import json
+
+    data_path = json.loads((job / "config.json").read_text())["data_path"]
+    assert Path(data_path).resolve() == (out.parent / "seqs" / "alpha_data.h5").resolve()
+    direct = tmp_path / "direct"
+    code, _, _ = cli(["run", data_path, "--out", str(direct), "--noise", "impulse", "--seed", "1",
+                      "--rays", "64", "--max-range", "20"], capsys)  # fmt: skip
+    assert code == 0
+    for name in DETERMINISTIC_OUTPUTS:
+        assert (direct / name).read_bytes() == (job / name).read_bytes(), name
+
+
+def test_process_pool_matches_in_process(batch_run, tmp_path, capsys):
+    manifest, out = batch_run
+    pool_out = tmp_path / "pool"
+    code, _, _ = cli(["batch", str(manifest), "--out", str(pool_out), "--jobs", "2"], capsys)
+    assert code == 0
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.name in DETERMINISTIC_OUTPUTS + ("batch_summary.csv",))
+    assert len(files) == 8 * 3 + 1
+    for rel in files:
+        assert (pool_out / rel).read_bytes() == (out / rel).read_bytes(), rel
+
+
+def test_single_seed_std_blank(sequences, tmp_path, capsys):
+    manifest = write_manifest(sequences, f'[defaults]\n{TINY}noise = "none"\nseeds = [5]\nlearners = "baseline"\n'
+                                         '[[sequence]]\ndata = "seqs/beta_data.h5"\n', name="one.toml")
+    code, _, _ = cli(["batch", str(manifest), "--out", str(tmp_path)], capsys)
+    assert code == 0
+    (row,) = read_csv(tmp_path / "batch_summary.csv")
+    (job_row,) = read_csv(tmp_path / "beta" / "none" / "seed5" / "summary.csv")
+    assert (row["learner"], row["count"], row["seeds"]) == ("baseline", "1", "5")
+    assert float(row["mae_mean"]) == float(job_row["mae"]) and row["mae_std"] == ""
+
+
+# ---------------------------------------------------------------- failures and resume
+
+
+def test_broken_sequence_is_listed_and_others_complete(sequences, tmp_path, capsys):
+    folder = tmp_path / "data"
+    folder.mkdir()
+    for name in ("alpha_data.h5", "alpha_pose_gt.h5"):
+        shutil.copy(sequences / "seqs" / name, folder / name)
+    (folder / "broken_data.h5").write_bytes(b"this is not an HDF5 file\n" * 10)
+    manifest = write_manifest(folder, f'[defaults]\n{TINY}noise = "none"\nseeds = [0, 1]\n'
+                                      '[[sequence]]\ndata = "*_data.h5"\n')
+    out = tmp_path / "out"
+    code, out_text, err = cli(["batch", str(manifest), "--out", str(out)], capsys)
+    assert code == 1
+    assert "2 of 4 jobs failed" in err and str(out / "failures.csv") in err
+    failures = read_csv(out / "failures.csv")
+    assert [(f["sequence"], f["noise"], f["seed"]) for f in failures] == [("broken", "none", "0"), ("broken", "none", "1")]
+    for f in failures:
+        assert f["exit_kind"] == "input_error" and f["exit_code"] == "2"
+        assert "broken_data.h5" in f["error"] and "\n" not in f["error"]
+    for seed in (0, 1):
+        assert all(r["complete"] == "true" for r in read_csv(out / "alpha" / "none" / f"seed{seed}" / "summary.csv"))
+    assert {r["sequence"] for r in read_csv(out / "batch_summary.csv")} == {"alpha"}
+    assert "4 jobs: 2 ran, 0 skipped" in out_text
+
+
+def test_resume_skips_complete_jobs(sequences, tmp_path, capsys):
+    manifest = write_manifest(tmp_path, f'[defaults]\n{TINY}noise = "none"\nseeds = [0, 1]\nlearners = "baseline,apg"\n'
+                                        f'[[sequence]]\ndata = "{sequences / "seqs" / "alpha_data.h5"}"\n')
+    out = tmp_path / "out"
+    assert cli(["batch", str(manifest), "--out", str(out)], capsys)[0] == 0
+    jobs = [out / "alpha" / "none" / f"seed{k}" for k in (0, 1)]
+    first = {j: (j / "steps.csv").read_bytes() for j in jobs}
+
+    def mtimes():
+        return [os.stat(j / "steps.csv").st_mtime_ns for j in jobs]
+
+    before = mtimes()
+    code, text, _ = cli(["batch", str(manifest), "--out", str(out)], capsys)
+    assert code == 0 and "0 ran, 2 skipped" in text
+    assert mtimes() == before
+
+    # a job cut short (complete=false) is run again; the complete one stays
+    summary = jobs[1] / "summary.csv"
+    summary.write_text(summary.read_text().replace(",true,", ",false,"))
+    code, text, _ = cli(["batch", str(manifest), "--out", str(out)], capsys)
+    assert code == 0 and "1 ran, 1 skipped" in text
+    after = mtimes()
+    assert after[0] == before[0] and after[1] != before[1]
+    assert (jobs[1] / "steps.csv").read_bytes() == first[jobs[1]]
+    assert all(r["complete"] == "true" for r in read_csv(summary))
+
+    # other parameters in the manifest: the old outputs do not count as done
+    manifest.write_text(manifest.read_text().replace("rays = 64", "rays = 48"))
+    code, text, _ = cli(["batch", str(manifest), "--out", str(out)], capsys)
+    assert code == 0 and "2 ran, 0 skipped" in text
+    assert {r["rays_per_scan"] for r in read_csv(jobs[0] / "summary.csv")} == {"48"}
+
+    code, text, _ = cli(["batch", str(manifest), "--out", str(out), "--force"], capsys)
+    assert code == 0 and "2 ran, 0 skipped" in text
+
+
+# ---------------------------------------------------------------- executors
+
+
+@pytest.mark.skipif(importlib.util.find_spec("distributed") is not None, reason="dask.distributed is installed")
+def test_dask_missing_is_a_clear_input_error(sequences, tmp_path, capsys):
+    manifest = write_manifest(tmp_path, f'[[sequence]]\ndata = "{sequences / "seqs" / "alpha_data.h5"}"\n')
+    code, _, err = cli(["batch", str(manifest), "--out", str(tmp_path / "out"), "--executor", "dask"], capsys)
+    assert code == 2 and "dask" in err and "\n" not in err.strip()
+    assert not (tmp_path / "out").exists()
+
+
+def test_dask_local_cluster_matches_in_process(batch_run, tmp_path, capsys):
+    pytest.importorskip("distributed")
+    manifest, out = batch_run
+    dask_out = tmp_path / "dask"
+    code, _, _ = cli(["batch", str(manifest), "--out", str(dask_out), "--executor", "dask", "--jobs", "2"], capsys)
+    assert code == 0
+    for rel in [p.relative_to(out) for p in out.rglob("*") if p.name in DETERMINISTIC_OUTPUTS + ("batch_summary.csv",)]:
+        assert (dask_out / rel).read_bytes() == (out / rel).read_bytes(), rel
+
+
+def test_bad_executor_options_exit_2(sequences, tmp_path, capsys):
+    manifest = write_manifest(tmp_path, f'[[sequence]]\ndata = "{sequences / "seqs" / "alpha_data.h5"}"\n')
+    code, _, err = cli(["batch", str(manifest), "--out", str(tmp_path / "o"), "--scheduler", "tcp://h:1"], capsys)
+    assert code == 2 and "--scheduler" in err
+    code, _, err = cli(["batch", str(manifest), "--jobs", "0"], capsys)
+    assert code == 2 and "--jobs" in err
+
+
+# ---------------------------------------------------------------- cli/ shell scripts
+
+
+def script_env():
+    return dict(os.environ, APGAME_EVAL=f"{sys.executable} -m m3ed_eval.cli")
+
+
+@pytest.mark.parametrize("script", sorted(SCRIPTS.glob("*.sh")), ids=lambda p: p.name)
+def test_script_syntax(script):
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
+    assert "set -euo pipefail" in script.read_text()
+
+
+def test_scripts_exist():
+    assert {p.name for p in SCRIPTS.glob("*.sh")} >= {"reproduce_table.sh", "run_folder.sh"}
+
+
+@pytest.mark.parametrize("args", [[], ["only-one"], ["/no/such/folder", "out"]])
+def test_run_folder_bad_arguments_exit_2(args, tmp_path):
+    proc = subprocess.run(["bash", str(SCRIPTS / "run_folder.sh"), *args], capture_output=True, text=True,
+                          env=script_env(), cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.splitlines()[-1].startswith("usage: run_folder.sh DIR OUT")
+
+
+def test_reproduce_table_bad_arguments_exit_2(tmp_path):
+    for args in (["a", "b", "c"], ["--bogus"], [str(tmp_path / "missing_data.h5")]):
+        proc = subprocess.run(["bash", str(SCRIPTS / "reproduce_table.sh"), *args], capture_output=True, text=True,
+                              env=script_env(), cwd=tmp_path)  # fmt: skip
+        assert proc.returncode == 2, args
+        assert proc.stderr.splitlines()[-1].startswith("usage: reproduce_table.sh")
+
+
+def test_run_folder_continues_past_a_broken_file(sequences, tmp_path):
+    folder = tmp_path / "data"
+    folder.mkdir()
+    for name in ("beta_data.h5", "beta_pose_gt.h5"):
+        shutil.copy(sequences / "seqs" / name, folder / name)
+    (folder / "aaa_data.h5").write_bytes(b"broken")  # sorted first: the good one must still run
+    out = tmp_path / "out"
+    proc = subprocess.run(["bash", str(SCRIPTS / "run_folder.sh"), str(folder), str(out), "--rays", "32",
+                           "--max-range", "20", "--noise", "none", "--learners", "baseline"],
+                          capture_output=True, text=True, env=script_env())  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert "2 sequences: 1 succeeded, 1 failed: aaa" in proc.stdout
+    rows = read_csv(out / "beta" / "summary.csv")
+    assert rows and all(r["complete"] == "true" for r in rows) and {r["rays_per_scan"] for r in rows} == {"32"}
+    assert not (out / "aaa" / "summary.csv").exists()
+    assert math.isfinite(float(rows[0]["mae"]))
