@@ -175,17 +175,24 @@ def test_reading_streams_one_sweep_at_a_time(tmp_path, synth_sequence, monkeypat
         return original(self, key)
 
     monkeypatch.setattr(h5py.Dataset, "__getitem__", recording_getitem)
-    ds = M3EDDataset(tmp_path / "long_data.h5")
     total_bytes = n * info.packets_per_frame * (info.packet_size + 1)
-    tracemalloc.start()
-    try:
-        count = sum(1 for _ in ds)
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert count == n
+
+    def traced_peak(stop):
+        ds = M3EDDataset(tmp_path / "long_data.h5", stop=stop)
+        tracemalloc.start()
+        try:
+            count = sum(1 for _ in ds)
+            return count, tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    count_short, peak_short = traced_peak(5)
+    reads.clear()
+    count, peak = traced_peak(None)
+    assert (count_short, count) == (5, n)
     assert reads == list(range(n))  # one integer index (= one (1, P, B) chunk) per scan
-    assert peak < total_bytes / 3, (peak, total_bytes)
+    # Memory stays flat with the file's length and far below the data's size.
+    assert peak < 1.25 * peak_short and peak < total_bytes / 3, (peak_short, peak, total_bytes)
 
 
 # ----------------------------------------------------------------------------- bad input via the CLI
