@@ -48,6 +48,8 @@ def synthetic_scans(n_scans, columns):
     scans = []
     for s in range(n_scans):
         origin = np.array([0.37 * s - 0.61, 0.113 * s + 0.05, 1.73 + 0.021 * s])
+        if s % 3 == 2:   # an origin on voxel corners: the walk's ties and float32 borders
+            origin = np.round(origin / RES) * RES
         rng = cast_scene(origin, dirs)
         ok = np.isfinite(rng)
         scans.append((origin, origin + dirs[ok] * rng[ok, None]))
