@@ -295,24 +295,28 @@ def run_job(job: Job) -> dict:
 
 
 def _in_process(jobs, n_jobs, scheduler):
-    for job in jobs:
-        yield job, run_job(job)
+    """Jobs one after another in this process (the default, --jobs 1)."""
+    return ((job, run_job(job)) for job in jobs)
 
 
 def _process_pool(jobs, n_jobs, scheduler):
+    """Jobs on a local pool of n_jobs worker processes, results as they finish."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     # Never fork: numba's and h5py's state in a forked child is not safe.
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    context = multiprocessing.get_context(method)
-    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=context)
-    try:
-        futures = {pool.submit(run_job, job): job for job in jobs}
-        for future in as_completed(futures):
-            yield futures[future], _future_result(futures[future], future.result)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context(method))
+
+    def results():
+        try:
+            futures = {pool.submit(run_job, job): job for job in jobs}
+            for future in as_completed(futures):
+                yield futures[future], _future_result(futures[future], future.result)
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    return results()
 
 
 def _future_result(job: Job, get) -> dict:
@@ -334,31 +338,37 @@ def _import_dask():
 
 
 def _dask(jobs, n_jobs, scheduler):
+    """Jobs on a Dask cluster: `scheduler`, or a local cluster of n_jobs single-thread workers.
+
+    Connects before returning, so an unreachable scheduler is an InputError before any output.
+    """
     distributed = _import_dask()
-    Client, LocalCluster, as_completed = distributed.Client, distributed.LocalCluster, distributed.as_completed
     cluster = None
-    try:
-        if scheduler:
+    if scheduler:
+        try:
+            client = distributed.Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            raise InputError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
+    else:
+        cluster = distributed.LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True,
+                                           dashboard_address=None)  # fmt: skip
+        client = distributed.Client(cluster)
+
+    def results():
+        try:
+            futures = {client.submit(run_job, job, pure=False): job for job in jobs}
             try:
-                client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError) as exc:
-                raise InputError(f"--scheduler {scheduler}: cannot connect to a Dask scheduler ({exc})") from None
-        else:
-            cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True, dashboard_address=None)
-            client = Client(cluster)
-        with client:
-            futures = {}
-            for job in jobs:
-                futures[client.submit(run_job, job, pure=False)] = job
-            try:
-                for future in as_completed(futures):
+                for future in distributed.as_completed(futures):
                     yield futures[future], _future_result(futures[future], future.result)
             except BaseException:
                 client.cancel(list(futures))
                 raise
-    finally:
-        if cluster is not None:
-            cluster.close()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+
+    return results()
 
 
 _EXECUTORS = {"in-process": _in_process, "local": _process_pool, "dask": _dask}
@@ -397,20 +407,22 @@ def run_batch(manifest, out_dir, n_jobs: int = 1, executor: str = "local", sched
     if executor == "dask":
         _import_dask()  # a missing extra is bad usage (exit 2), found before any job runs
     man = manifest if isinstance(manifest, Manifest) else load_manifest(manifest)
-    out = check_writable(out_dir)
-    jobs = man.jobs(out)
+    # absolute job folders: workers of a pool or a cluster need not share this process's cwd
+    jobs = man.jobs(Path(out_dir).absolute())
     echo = echo or (lambda text: sys.stderr.write(text + "\n"))
 
     todo, skipped = [], []
     for job in jobs:
         (skipped if (not force and is_done(job)) else todo).append(job)
     kind = "dask" if executor == "dask" else ("local" if n_jobs > 1 else "in-process")
+    out = check_writable(out_dir)
+    results = _EXECUTORS[kind](todo, n_jobs, scheduler) if todo else iter(())  # connects to Dask here
     ran, failures = [], []
     bar = progress(total=len(jobs), desc="batch", quiet=quiet, unit="job")
     bar.update(len(skipped))
     try:
         if todo:
-            for job, result in _EXECUTORS[kind](todo, n_jobs, scheduler):
+            for job, result in results:
                 for warning in result.get("warnings") or ():
                     bar.write(f"apgame-eval: warning: {job.label}: {warning}", file=sys.stderr)
                 if result["status"] == "ok":
