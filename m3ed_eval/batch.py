@@ -306,17 +306,37 @@ def _process_pool(jobs, n_jobs, scheduler):
 
     # Never fork: numba's and h5py's state in a forked child is not safe.
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=multiprocessing.get_context(method))
+    context = multiprocessing.get_context(method)
+    stop = context.Event()
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker, initargs=(stop,))
 
     def results():
         try:
-            futures = {pool.submit(run_job, job): job for job in jobs}
+            futures = {pool.submit(_pool_job, job): job for job in jobs}
             for future in as_completed(futures):
                 yield futures[future], _future_result(futures[future], future.result)
+        except BaseException:
+            stop.set()  # jobs already handed to a worker return at once instead of running
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
     return results()
+
+
+_STOP_EVENT = None  # in a pool worker: set by the batch process after Ctrl-C
+
+
+def _init_worker(stop_event) -> None:
+    global _STOP_EVENT
+    _STOP_EVENT = stop_event
+
+
+def _pool_job(job: Job) -> dict:
+    if _STOP_EVENT is not None and _STOP_EVENT.is_set():
+        return dict(label=job.label, status="failed", exit_kind="cancelled", exit_code=130,
+                    error="batch interrupted before the job started", warnings=[], seconds=0.0)
+    return run_job(job)
 
 
 def _future_result(job: Job, get) -> dict:
