@@ -152,6 +152,17 @@ def test_sweeps_without_valid_columns_are_skipped(tmp_path):
     assert list(ds) == [] and ds.skipped == {"no_valid_columns": 2}
 
 
+def test_dead_columns_are_flagged_so_no_return_free_skips_them(tmp_path):
+    metadata = make_metadata("512x10", beams=16)
+    column_valid = np.ones(512, bool)
+    column_valid[100:132] = False
+    write_sequence(tmp_path / "gap", metadata, lambda start: (start * 1000 + np.arange(512) * 195_000).astype(np.uint64),
+                   1, column_valid=column_valid)  # fmt: skip
+    (scan,) = list(M3EDDataset(tmp_path / "gap_data.h5"))
+    np.testing.assert_array_equal(scan.extra["column_valid"], column_valid)
+    assert not scan.valid[:, 100:132].any() and scan.valid[:, column_valid].all()
+
+
 def test_reading_streams_one_sweep_at_a_time(tmp_path, synth_sequence, monkeypatch):
     data_path, pose_path = synth_sequence
     # A long file: the first sweep's packets repeated 60 times (48 MB uncompressed).

@@ -242,7 +242,12 @@ class M3EDDataset:
                     column_poses=column_poses,
                     lut_direction=direction,
                     lut_offset=offset,
-                    extra={"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity},
+                    extra={
+                        "frame_id": sweep.frame_id,
+                        "reflectivity": sweep.reflectivity,
+                        # columns that never arrived have a beam direction but no measurement
+                        "column_valid": sweep.column_valid,
+                    },
                 )
 
     def _skip(self, reason: str) -> None:

@@ -362,7 +362,7 @@ class RosbagDataset:
                 self._skip("no_valid_columns")
                 continue
             scan = self._posed_scan(k, sweep.xyz, np.where(sweep.valid, sweep.range_mm * 0.001, 0.0), sweep.valid,
-                                    column_ts_us, direction, offset, {"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity})  # fmt: skip
+                                    column_ts_us, direction, offset, {"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity, "column_valid": sweep.column_valid})  # fmt: skip
             if scan is not None:
                 yield scan
 
