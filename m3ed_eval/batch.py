@@ -13,9 +13,13 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .errors import InputError, RunFailed
 from .report import check_writable, write_csv_atomic
+
+if TYPE_CHECKING:
+    from .pipeline import RunConfig
 
 # Keys of a [[sequence]] entry that are not run options.
 SEQUENCE_KEYS = ("data", "name", "poses")
@@ -59,7 +63,7 @@ class Job:
     seed: int
     data_path: str
     out_dir: str
-    config: object  # a validated RunConfig with noise == (noise,) and seed == seed
+    config: RunConfig  # validated, with noise == (noise,) and seed == seed
 
     @property
     def label(self) -> str:
@@ -72,7 +76,7 @@ class Sequence:
 
     name: str
     data_path: str
-    config: object  # RunConfig, validated, noise = every noise type of this sequence
+    config: RunConfig  # validated; noise = every noise type of this sequence
     seeds: tuple
 
 

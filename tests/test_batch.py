@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from m3ed_eval.batch import load_manifest, mean_std
+from m3ed_eval.batch import load_manifest, mean_std, run_job
 from m3ed_eval.cli import main
 from m3ed_eval.datasets.synth import synthesize
-from m3ed_eval.errors import InputError
+from m3ed_eval.errors import InputError, RunFailed
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "cli"
@@ -393,3 +393,22 @@ def test_run_folder_continues_past_a_broken_file(sequences, tmp_path):
     assert rows and all(r["complete"] == "true" for r in rows) and {r["rays_per_scan"] for r in rows} == {"32"}
     assert not (out / "aaa" / "summary.csv").exists()
     assert math.isfinite(float(rows[0]["mae"]))
+
+
+@pytest.mark.parametrize("error, kind, code", [
+    (RunFailed("data.h5: run stopped part-way (bad packet)\nsecond line"), "run_failed", 1),
+    (InputError("data.h5: not an HDF5 file"), "input_error", 2),
+    (ZeroDivisionError("division by zero"), "internal_error", 1),
+])
+def test_run_job_maps_failures_to_exit_kinds(sequences, tmp_path, monkeypatch, error, kind, code):
+    import m3ed_eval.pipeline
+
+    def failing_run(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(m3ed_eval.pipeline, "run_evaluation", failing_run)
+    manifest = write_manifest(tmp_path, f'[[sequence]]\ndata = "{sequences / "seqs" / "alpha_data.h5"}"\nseeds = [0]\n')
+    job = load_manifest(manifest).jobs(tmp_path / "out")[0]
+    result = run_job(job)
+    assert (result["status"], result["exit_kind"], result["exit_code"]) == ("failed", kind, code)
+    assert "\n" not in result["error"] and str(error).split("\n")[0] in result["error"]
