@@ -462,3 +462,41 @@ def test_ply_export_is_readable(tmp_path):
     assert (body[:, 3] > 0.5).all()
     # a stricter threshold keeps only the surer voxels
     assert m.export_ply(tmp_path / "sure.ply", min_probability=0.8) == np.sum(probs > 0.8)
+
+
+def test_parallel_walk_gives_the_serial_map(monkeypatch):
+    """Big scans are walked by two threads with a serial finish; the map must not change."""
+    import m3ed_eval.mapping.occupancy as occupancy
+    rng = np.random.default_rng(21)
+    scans = []
+    for s in range(3):
+        o = np.array([0.9 * s, 0.2, 1.1])
+        scans.append((o, o + rng.normal(size=(6000, 3)) * [6.0, 6.0, 1.0]))
+    maps = []
+    # serial; parallel (deferring rays at the frontier); parallel with tiny thread buffers
+    for min_rays, buffer in ((10 ** 9, None), (1024, None), (1024, 100)):
+        monkeypatch.setattr(occupancy, "PARALLEL_MIN_RAYS", min_rays)
+        m = OccupancyMap(resolution=0.2, max_range=8.0, initial_blocks=16)
+        if buffer:
+            m._chunk_touched = np.empty((2, buffer), dtype=np.int64)
+            m._chunk_touched_next = buffer
+        for o, pts in scans[:1] if buffer else scans:
+            m.integrate(o, pts)
+        maps.append(m)
+    assert maps[1].last_deferred_rays > 0
+    assert maps[2].last_deferred_rays > 5000
+    one = OccupancyMap(resolution=0.2, max_range=8.0)
+    monkeypatch.setattr(occupancy, "PARALLEL_MIN_RAYS", 10 ** 9)
+    one.integrate(*scans[0])
+    assert one.recount() == maps[2].recount()
+    (ia, pa), (ib, pb) = maps[0].known_voxels(), maps[1].known_voxels()
+    oa, ob = np.lexsort(ia.T), np.lexsort(ib.T)
+    np.testing.assert_array_equal(ia[oa], ib[ob])
+    np.testing.assert_array_equal(pa[oa], pb[ob])
+    sa, sb = maps[0].stats(), maps[1].stats()
+    assert sa["known"] == sb["known"] and sa["occupied"] == sb["occupied"]
+    assert sa["entropy_bits"] == pytest.approx(sb["entropy_bits"], rel=1e-12)
+    ref = RefMap(0.2, 8.0)
+    for o, pts in scans:
+        ref.integrate(np.broadcast_to(o, pts.shape), pts)
+    assert_same_as_ref(maps[1], ref)

@@ -3,7 +3,7 @@
 Everything here works on flat numpy arrays owned by `OccupancyMap`; no Python objects in loops.
 """
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 BLOCK_SHIFT = 3                      # 8 x 8 x 8 voxels per block
 BLOCK_SIDE = 1 << BLOCK_SHIFT
@@ -319,24 +319,51 @@ def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, counters
     return DONE, kinds.shape[0]
 
 
-@njit(cache=True)
-def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_vals, block_keys,
-              counters, block_stamp, scan_bits, scan_id, touched, start):
-    """Walk every HIT / FREE ray (as ray_keys) and append its free voxels to `touched`.
+# saved walk state of a deferred ray: kx, ky, kz, steps (int64) and tmx, tmy, tmz (float64)
+DEFER_INTS = 4
+DEFER_FLOATS = 3
 
-    Voxels this scan already holds (occupied end voxels, or free from another ray) are
-    skipped, so each voxel is updated once and occupied wins. Resumable like mark_hits; a
-    resumed ray is walked again, which only revisits voxels it already holds. The walk is
-    written out here (not via ray_keys) because a per-voxel call costs more than the walk.
+
+@njit(cache=True)
+def _save_walk(defer_ray, defer_int, defer_float, n, i, kx, ky, kz, steps, tmx, tmy, tmz):
+    """Save ray i's walk state (to finish it later); returns the new count."""
+    defer_ray[n] = i
+    defer_int[n, 0] = kx
+    defer_int[n, 1] = ky
+    defer_int[n, 2] = kz
+    defer_int[n, 3] = steps
+    defer_float[n, 0] = tmx
+    defer_float[n, 1] = tmy
+    defer_float[n, 2] = tmz
+    return n + 1
+
+
+@njit(cache=True)
+def walk_rays(origins, ends, kinds, res, inv_res, max_steps, first, n_jobs, from_saved,
+              saved_ray, saved_int, saved_float, table_keys, table_vals, block_keys, counters,
+              allocate, occ_stamp, occ_bits, own_stamp, own_bits, scan_id, touched, nt,
+              defer_ray, defer_int, defer_float, n_defer):
+    """Walk HIT / FREE rays (as ray_keys) and append their new free voxels to `touched`.
+
+    Jobs are rays first .. first+n_jobs-1 from their start, or (from_saved) the saved rays
+    saved_ray[:n_jobs] from their saved walk state. A voxel is new unless the scan's occupied
+    set (occ_stamp / occ_bits, per block a scan stamp and 512 bits) or this walker's own set
+    (own_*) holds it; new voxels join the own set. Serial use passes the same arrays for
+    both; parallel walkers each own theirs and leave the shared table untouched.
+    With allocate, missing blocks are created and (status, job to redo, nt, n_defer) comes
+    back when the pool or `touched` is full (redoing a ray only revisits its own voxels).
+    Without, a ray that meets a missing block or a full `touched` is saved to defer_* and
+    the walk goes on with the next ray. The walk is written out here, not per voxel through
+    ray_keys, because a call per voxel costs more than the walk.
     """
-    nt = counters[1]
     cur_key = np.int64(EMPTY)
     cur_slot = np.int64(-1)
-    max_steps = longest + 8
     mask = table_keys.shape[0] - 1
-    bits = scan_bits.reshape(-1)
+    words = BLOCK_VOXELS // 64
     base = np.int64(0)
-    for i in range(start, kinds.shape[0]):
+    occ_live = False
+    for job in range(n_jobs):
+        i = saved_ray[job] if from_saved else first + job
         if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
             continue
         (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
@@ -345,6 +372,10 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
         if same:
             continue
         steps = 0
+        if from_saved:
+            kx, ky, kz, steps = (saved_int[job, 0], saved_int[job, 1], saved_int[job, 2],
+                                 saved_int[job, 3])
+            tmx, tmy, tmz = saved_float[job, 0], saved_float[job, 1], saved_float[job, 2]
         new_block = True
         while True:
             # visit (kx, ky, kz): the origin voxel first, then every voxel the walk enters;
@@ -359,24 +390,33 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
                             slot = table_vals[hs]
                             break
                         hs = (hs + 1) & mask
-                    if slot < 0:   # a new block (rare): the slow path
+                    if slot < 0 and allocate:   # a new block (rare): the slow path
                         slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
+                        if slot < 0:
+                            return NEED_BLOCKS, job, nt, n_defer
                     if slot < 0:
-                        counters[1] = nt
-                        return NEED_BLOCKS, i
+                        n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                             kx, ky, kz, steps, tmx, tmy, tmz)
+                        break
                     cur_key = bkey
                     cur_slot = slot
-                    if block_stamp[cur_slot] != scan_id:
-                        _clear_block_bits(cur_slot, block_stamp, scan_bits, scan_id)
-                    base = cur_slot * (BLOCK_VOXELS // 64)
+                    base = cur_slot * words
+                    if own_stamp[cur_slot] != scan_id:
+                        own_stamp[cur_slot] = scan_id
+                        for w in range(words):
+                            own_bits[base + w] = 0
+                    occ_live = occ_stamp[cur_slot] == scan_id
             loc = local_index(kx, ky, kz)
             w = base + (loc >> 6)
             bit = np.int64(1) << (loc & 63)
-            if not (bits[w] & bit):
+            if not ((occ_live and (occ_bits[w] & bit)) or (own_bits[w] & bit)):
                 if nt >= touched.shape[0]:
-                    counters[1] = nt
-                    return NEED_TOUCHED, i
-                bits[w] |= bit
+                    if allocate:
+                        return NEED_TOUCHED, job, nt, n_defer
+                    n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                         kx, ky, kz, steps, tmx, tmy, tmz)
+                    break
+                own_bits[w] |= bit
                 touched[nt] = cur_slot * BLOCK_VOXELS + loc
                 nt += 1
             steps += 1
@@ -402,8 +442,52 @@ def mark_free(origins, ends, kinds, res, inv_res, longest, table_keys, table_val
                 break
             if min(tmx, min(tmy, tmz)) > length:
                 break
-    counters[1] = nt
-    return DONE, kinds.shape[0]
+    return DONE, n_jobs, nt, n_defer
+
+
+@njit(cache=True, parallel=True)
+def walk_rays_parallel(origins, ends, kinds, res, inv_res, max_steps, table_keys, table_vals,
+                       block_keys, counters, occ_stamp, occ_bits, own_stamp, own_bits, scan_id,
+                       touched, n_touched, defer_ray, defer_int, defer_float, n_defer):
+    """walk_rays without allocation on fixed contiguous chunks of rays, one chunk a thread.
+
+    Row c of own_* / touched / defer_* belongs to chunk c; n_touched / n_defer get the counts.
+    The chunking depends only on the number of rows, so results do not depend on threads.
+    """
+    n_chunks = touched.shape[0]
+    n = kinds.shape[0]
+    for c in prange(n_chunks):
+        lo = n * c // n_chunks
+        hi = n * (c + 1) // n_chunks
+        _, _, nt, nd = walk_rays(origins, ends, kinds, res, inv_res, max_steps, lo, hi - lo,
+                                 False, defer_ray[c], defer_int[c], defer_float[c], table_keys,
+                                 table_vals, block_keys, counters, False, occ_stamp, occ_bits,
+                                 own_stamp[c], own_bits[c], scan_id, touched[c], 0,
+                                 defer_ray[c], defer_int[c], defer_float[c], 0)
+        n_touched[c] = nt
+        n_defer[c] = nd
+
+
+@njit(cache=True)
+def merge_touched(chunk_touched, n_chunk, block_stamp, scan_bits, scan_id, touched, nt):
+    """Append the chunks' voxels to `touched` in chunk order, once each (shared set)."""
+    words = BLOCK_VOXELS // 64
+    for c in range(chunk_touched.shape[0]):
+        for t in range(n_chunk[c]):
+            f = chunk_touched[c, t]
+            slot = f // BLOCK_VOXELS
+            loc = f - slot * BLOCK_VOXELS
+            if block_stamp[slot] != scan_id:
+                block_stamp[slot] = scan_id
+                for w in range(words):
+                    scan_bits[slot * words + w] = 0
+            w = slot * words + (loc >> 6)
+            bit = np.int64(1) << (loc & 63)
+            if not (scan_bits[w] & bit):
+                scan_bits[w] |= bit
+                touched[nt] = f
+                nt += 1
+    return nt
 
 
 @njit(cache=True)
@@ -423,9 +507,10 @@ def probability_of(log_odds):
 ENTROPY_CACHE = 4096
 
 
-def new_entropy_cache():
-    """Direct-mapped memo of H(p(L)) keyed by the float32 log-odds value (few distinct ones)."""
-    return np.full(ENTROPY_CACHE, np.nan, dtype=np.float32), np.zeros(ENTROPY_CACHE)
+def new_entropy_cache(rows):
+    """Direct-mapped memos of H(p(L)) keyed by the float32 log-odds value (few distinct ones),
+    one row per parallel worker."""
+    return np.full((rows, ENTROPY_CACHE), np.nan, dtype=np.float32), np.zeros((rows, ENTROPY_CACHE))
 
 
 @njit(cache=True)
@@ -451,14 +536,14 @@ def updated(log_odds, delta, lo, hi):
 
 
 @njit(cache=True)
-def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi, totals,
+def apply_updates(touched, first, last, n_occupied, log_odds, known, hit, miss, lo, hi, totals,
                   cache_l, cache_h):
-    """Apply hit to touched[:n_occupied] and miss to the rest; keep running map totals.
+    """Apply hit to touched[:n_occupied] and miss to the rest, entries first .. last-1.
 
-    totals (float64): [known, occupied, entropy_bits of known voxels]. log_odds / known are
-    (blocks, 512); hit, miss, lo, hi float32.
+    totals (float64) gets the changes of [known, occupied, entropy_bits of known voxels].
+    log_odds / known are (blocks, 512); hit, miss, lo, hi float32.
     """
-    for t in range(n_touched):
+    for t in range(first, last):
         f = touched[t]
         slot = f // BLOCK_VOXELS
         loc = f - slot * BLOCK_VOXELS
@@ -483,6 +568,21 @@ def apply_updates(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo
         totals[2] += cache_h[m]
         if after > 0:
             totals[1] += 1.0
+
+
+@njit(cache=True, parallel=True)
+def apply_updates_parallel(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi,
+                           chunk_totals, cache_l, cache_h):
+    """apply_updates on fixed chunks (one row of chunk_totals / cache_* each) in parallel.
+
+    Each voxel appears once in touched, so the chunks write disjoint voxels.
+    """
+    n_chunks = chunk_totals.shape[0]
+    for c in prange(n_chunks):
+        chunk_totals[c, :] = 0.0
+        apply_updates(touched, n_touched * c // n_chunks, n_touched * (c + 1) // n_chunks,
+                      n_occupied, log_odds, known, hit, miss, lo, hi, chunk_totals[c],
+                      cache_l[c], cache_h[c])
 
 
 @njit(cache=True)

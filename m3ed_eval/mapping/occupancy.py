@@ -13,6 +13,10 @@ from m3ed_eval.errors import InputError
 from m3ed_eval.mapping import kernels as K
 
 
+PARALLEL_CHUNKS = 2        # fixed, so that results never depend on the thread count
+PARALLEL_MIN_RAYS = 4096   # below this one serial walk is faster than starting threads
+
+
 def logodds(p: float) -> np.float32:
     """log(p / (1 - p)) rounded to float32, as OctoMap's logodds()."""
     return np.float32(math.log(p / (1.0 - p)))
@@ -74,7 +78,7 @@ class RayProbe:
         m = occupancy_map
         K.realized_from_record(self._offsets, self._block, self._local, self._h_before,
                                m._table_keys, m._table_vals, m._log_odds, m._known, out,
-                               *m._entropy_cache)
+                               m._entropy_cache[0][0], m._entropy_cache[1][0])
         return out
 
 
@@ -133,7 +137,13 @@ class OccupancyMap:
         self._known = np.zeros((n, K.BLOCK_VOXELS), dtype=np.uint8)
         self._block_stamp = np.zeros(n, dtype=np.int64)
         self._scan_bits = np.zeros((n, K.BLOCK_VOXELS // 64), dtype=np.int64)
-        self._entropy_cache = K.new_entropy_cache()
+        self._entropy_cache = K.new_entropy_cache(PARALLEL_CHUNKS)
+        self._chunk_totals = np.zeros((PARALLEL_CHUNKS, 3), dtype=np.float64)
+        self._chunk_stamp = np.zeros((0, 0), dtype=np.int64)   # parallel walkers' own sets
+        self._chunk_bits = np.zeros((0, 0), dtype=np.int64)
+        self._chunk_touched = np.empty((PARALLEL_CHUNKS, 1 << 19), dtype=np.int64)
+        self._chunk_touched_next = 1 << 19
+        self.last_deferred_rays = 0
         self._touched = np.empty(1 << 18, dtype=np.int64)
         self._counters = np.zeros(2, dtype=np.int64)   # [blocks in use, touched entries]
         self._totals = np.zeros(3, dtype=np.float64)   # [known, occupied, entropy bits]
@@ -215,19 +225,19 @@ class OccupancyMap:
                 break
             self._grow(status)
         n_occupied = int(self._counters[1])
-        start = 0
-        while True:
-            status, start = K.mark_free(org, ends, kinds, self.resolution, self.inv_resolution,
-                                        longest, self._table_keys, self._table_vals,
-                                        self._block_keys, self._counters, self._block_stamp,
-                                        self._scan_bits, sid, self._touched, start)
-            if status == K.DONE:
-                break
-            self._grow(status)
+        self._walk_free(org, ends, kinds, longest + 8, sid)
         n_touched = int(self._counters[1])
-        K.apply_updates(self._touched, n_touched, n_occupied, self._log_odds, self._known,
-                        self._hit, self._miss, self._lo, self._hi, self._totals,
-                        *self._entropy_cache)
+        args = (self._log_odds, self._known, self._hit, self._miss, self._lo, self._hi)
+        if n_touched >= PARALLEL_MIN_RAYS:
+            K.apply_updates_parallel(self._touched, n_touched, n_occupied, *args,
+                                     self._chunk_totals, *self._entropy_cache)
+            self._totals += self._chunk_totals.sum(axis=0)
+        else:
+            self._chunk_totals[0] = 0.0
+            K.apply_updates(self._touched, 0, n_touched, n_occupied, *args,
+                            self._chunk_totals[0], self._entropy_cache[0][0],
+                            self._entropy_cache[1][0])
+            self._totals += self._chunk_totals[0]
         self.scans_integrated += 1
         kr, kn = kinds[:n_ret], kinds[n_ret:]
         counts = np.bincount(kr, minlength=5)
@@ -264,6 +274,68 @@ class OccupancyMap:
                                  self._log_odds, self._known, self._totals, start)
             if start < pts.shape[0]:
                 self._grow_blocks()
+
+    def _walk_free(self, org, ends, kinds, max_steps, sid):
+        """Append every new free voxel of the scan to self._touched (counters[1] entries).
+
+        Large scans are walked by PARALLEL_CHUNKS threads on fixed chunks of rays without
+        creating blocks; the rays that met a missing block (the map's frontier) or a full
+        buffer are saved and finished serially, creating blocks. The union of the walks, and
+        so the map, is the same as one serial walk.
+        """
+        n = kinds.shape[0]
+        no_rays = np.zeros(1, dtype=np.int64)
+        no_int = np.zeros((1, K.DEFER_INTS), dtype=np.int64)
+        no_float = np.zeros((1, K.DEFER_FLOATS), dtype=np.float64)
+        if n >= PARALLEL_MIN_RAYS:
+            c = PARALLEL_CHUNKS
+            chunk = n // c + 1
+            pool = self._block_keys.shape[0]
+            if self._chunk_stamp.shape != (c, pool):
+                self._chunk_stamp = np.zeros((c, pool), dtype=np.int64)
+                self._chunk_bits = np.zeros((c, pool * K.BLOCK_VOXELS // 64), dtype=np.int64)
+            n_chunk = np.zeros(c, dtype=np.int64)
+            n_defer = np.zeros(c, dtype=np.int64)
+            d_ray = np.empty((c, chunk), dtype=np.int64)
+            d_int = np.empty((c, chunk, K.DEFER_INTS), dtype=np.int64)
+            d_float = np.empty((c, chunk, K.DEFER_FLOATS), dtype=np.float64)
+            K.walk_rays_parallel(org, ends, kinds, self.resolution, self.inv_resolution,
+                                 max_steps, self._table_keys, self._table_vals,
+                                 self._block_keys, self._counters, self._block_stamp,
+                                 self._scan_bits.reshape(-1), self._chunk_stamp,
+                                 self._chunk_bits, sid, self._chunk_touched, n_chunk, d_ray,
+                                 d_int, d_float, n_defer)
+            if n_chunk.max() == self._chunk_touched.shape[1]:   # next scan: a bigger buffer
+                self._chunk_touched_next = 2 * self._chunk_touched.shape[1]
+            while self._touched.shape[0] < self._counters[1] + n_chunk.sum():
+                self._grow(K.NEED_TOUCHED)
+            self._counters[1] = K.merge_touched(self._chunk_touched, n_chunk, self._block_stamp,
+                                                self._scan_bits.reshape(-1), sid, self._touched,
+                                                int(self._counters[1]))
+            jobs = (np.concatenate([d_ray[k, :n_defer[k]] for k in range(c)]),
+                    np.concatenate([d_int[k, :n_defer[k]] for k in range(c)]),
+                    np.concatenate([d_float[k, :n_defer[k]] for k in range(c)]))
+            from_saved, first, n_jobs = True, 0, len(jobs[0])
+            self.last_deferred_rays = n_jobs
+            if self._chunk_touched.shape[1] < self._chunk_touched_next:
+                self._chunk_touched = np.empty((c, self._chunk_touched_next), dtype=np.int64)
+        else:
+            jobs = (no_rays, no_int, no_float)
+            from_saved, first, n_jobs = False, 0, n
+        done = 0
+        while done < n_jobs:
+            saved = tuple(a[done:] for a in jobs) if from_saved else jobs
+            bits = self._scan_bits.reshape(-1)
+            status, job, nt, _ = K.walk_rays(
+                org, ends, kinds, self.resolution, self.inv_resolution, max_steps,
+                first + (0 if from_saved else done), n_jobs - done, from_saved, *saved,
+                self._table_keys, self._table_vals, self._block_keys, self._counters, True,
+                self._block_stamp, bits, self._block_stamp, bits, sid, self._touched,
+                int(self._counters[1]), no_rays, no_int, no_float, 0)
+            self._counters[1] = nt
+            done += job
+            if status != K.DONE:
+                self._grow(status)
 
     # ---- queries -------------------------------------------------------------------------
     def _lookup(self, points):
@@ -302,7 +374,8 @@ class OccupancyMap:
         used = K.gain_rays(o, d, self.max_range, self.resolution, self.inv_resolution,
                            self._table_keys, self._table_vals, self._log_odds, self._known,
                            self._hit, self._miss, self._lo, self._hi, record, gains, counts,
-                           rec_block, rec_local, rec_h, offsets, *self._entropy_cache)
+                           rec_block, rec_local, rec_h, offsets, self._entropy_cache[0][0],
+                           self._entropy_cache[1][0])
         if record:
             return RayProbe(gains, counts, offsets, rec_block[:used].copy(),
                             rec_local[:used].copy(), rec_h[:used].copy())
@@ -326,7 +399,8 @@ class OccupancyMap:
         known, occupied, entropy = self._totals
         nbytes = sum(a.nbytes for a in (self._table_keys, self._table_vals, self._block_keys,
                                         self._log_odds, self._known, self._block_stamp,
-                                        self._scan_bits, self._touched))
+                                        self._scan_bits, self._touched, self._chunk_stamp,
+                                        self._chunk_bits, self._chunk_touched))
         return {"known": int(known), "occupied": int(occupied), "free": int(known - occupied),
                 "entropy_bits": float(entropy), "bytes": int(nbytes), "blocks": self.n_blocks}
 
