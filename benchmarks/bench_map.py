@@ -63,11 +63,14 @@ def main():
     warm = OccupancyMap(resolution=args.resolution, max_range=args.max_range)
     o, p, d = sweeps[0]
     pr = warm.probe_rays(o, d[:8])
-    warm.integrate(o, p[:64])
+    warm.integrate(o, p[:64])          # the serial kernels
+    warm.integrate(o, p)               # the parallel ones (and the thread pool)
     pr.realized_gain(warm)
     warm.stats()
     cold_s = time.perf_counter() - t0
-    print(f"cold start (import + JIT compile or cache load): {cold_s:.2f} s")
+    del warm
+    print(f"cold start (import + JIT compile or cache load + one sweep): {cold_s:.2f} s "
+          f"(run with NUMBA_CACHE_DIR=$(mktemp -d) to see a fresh compile)")
 
     m = OccupancyMap(resolution=args.resolution, max_range=args.max_range)
     rng = np.random.default_rng(0)
@@ -95,6 +98,9 @@ def main():
           f"{1e3 * t_real / len(sweeps):.1f} ms per scan); {voxels / len(sweeps):.0f} voxel "
           f"updates/scan; integrate alone {len(sweeps) / t_int:.2f} scans/s")
     print(f"  map: {st['known']} known voxels, {st['blocks']} blocks, {st['bytes'] / 2**20:.1f} MiB")
+    peak_ours = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  peak memory so far (ru_maxrss, incl. the {len(sweeps)} sweeps held in memory): "
+          f"{peak_ours:.0f} MiB")
 
     import octomap
     tree = octomap.OcTree(args.resolution)
@@ -109,7 +115,7 @@ def main():
     print(f"ratio ours full step / octomap insertion: {ours / oct_rate:.1f}x "
           f"(integrate alone: {len(sweeps) / t_int / oct_rate:.1f}x)")
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"peak memory (ru_maxrss, whole process incl. octomap and sweeps): {peak_mib:.0f} MiB")
+    print(f"peak memory (ru_maxrss, whole process, after octomap too): {peak_mib:.0f} MiB")
 
 
 if __name__ == "__main__":

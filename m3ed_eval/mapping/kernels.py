@@ -227,11 +227,12 @@ def truncated_end(ox, oy, oz, dx, dy, dz, max_range_f32):
 
 
 @njit(cache=True)
-def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kinds, ends):
+def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kinds, ends, side):
     """Decide per return what it does to the map (KIND_*) and where its walk ends.
 
     origins, points: (N, 3) float32; rows from free_from on hold directions of no-return rays
-    (free out to max_range). kinds (N,) int8 and ends (N, 3) float32 are outputs.
+    (free out to max_range). kinds (N,) int8, ends (N, 3) float32 and side (N,) int8 (the
+    half-plane dy >= 0 of the ray, to split work spatially between threads) are outputs.
     Returns the largest |key difference| sum over walked rays (a bound on walk length).
     """
     mr32 = np.float32(max_range)
@@ -264,6 +265,7 @@ def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kin
             kinds[i] = KIND_OUT_OF_BOUNDS
             continue
         kinds[i] = kind
+        side[i] = 1 if ey - oy >= 0 else 0
         ends[i, 0] = ex
         ends[i, 1] = ey
         ends[i, 2] = ez
@@ -339,14 +341,14 @@ def _save_walk(defer_ray, defer_int, defer_float, n, i, kx, ky, kz, steps, tmx, 
 
 
 @njit(cache=True)
-def walk_rays(origins, ends, kinds, res, inv_res, max_steps, first, n_jobs, from_saved,
-              saved_ray, saved_int, saved_float, table_keys, table_vals, block_keys, counters,
+def walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_jobs, from_saved,
+              saved_int, saved_float, table_keys, table_vals, block_keys, counters,
               allocate, occ_stamp, occ_bits, own_stamp, own_bits, scan_id, touched, nt,
               defer_ray, defer_int, defer_float, n_defer):
     """Walk HIT / FREE rays (as ray_keys) and append their new free voxels to `touched`.
 
-    Jobs are rays first .. first+n_jobs-1 from their start, or (from_saved) the saved rays
-    saved_ray[:n_jobs] from their saved walk state. A voxel is new unless the scan's occupied
+    Jobs are the rays ray_ids[:n_jobs] from their start, or (from_saved) from their saved
+    walk state saved_int / saved_float[:n_jobs]. A voxel is new unless the scan's occupied
     set (occ_stamp / occ_bits, per block a scan stamp and 512 bits) or this walker's own set
     (own_*) holds it; new voxels join the own set. Serial use passes the same arrays for
     both; parallel walkers each own theirs and leave the shared table untouched.
@@ -363,7 +365,7 @@ def walk_rays(origins, ends, kinds, res, inv_res, max_steps, first, n_jobs, from
     base = np.int64(0)
     occ_live = False
     for job in range(n_jobs):
-        i = saved_ray[job] if from_saved else first + job
+        i = ray_ids[job]
         if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
             continue
         (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
@@ -446,21 +448,19 @@ def walk_rays(origins, ends, kinds, res, inv_res, max_steps, first, n_jobs, from
 
 
 @njit(cache=True, parallel=True)
-def walk_rays_parallel(origins, ends, kinds, res, inv_res, max_steps, table_keys, table_vals,
-                       block_keys, counters, occ_stamp, occ_bits, own_stamp, own_bits, scan_id,
-                       touched, n_touched, defer_ray, defer_int, defer_float, n_defer):
-    """walk_rays without allocation on fixed contiguous chunks of rays, one chunk a thread.
+def walk_rays_parallel(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_rays,
+                       table_keys, table_vals, block_keys, counters, occ_stamp, occ_bits,
+                       own_stamp, own_bits, scan_id, touched, n_touched, defer_ray, defer_int,
+                       defer_float, n_defer):
+    """walk_rays without allocation on fixed groups of rays (ray_ids[c, :n_rays[c]]) in
+    parallel, one group per thread.
 
-    Row c of own_* / touched / defer_* belongs to chunk c; n_touched / n_defer get the counts.
-    The chunking depends only on the number of rows, so results do not depend on threads.
+    Row c of own_* / touched / defer_* belongs to group c; n_touched / n_defer get the counts.
+    Groups are fixed by the caller, so results never depend on the number of threads.
     """
-    n_chunks = touched.shape[0]
-    n = kinds.shape[0]
-    for c in prange(n_chunks):
-        lo = n * c // n_chunks
-        hi = n * (c + 1) // n_chunks
-        _, _, nt, nd = walk_rays(origins, ends, kinds, res, inv_res, max_steps, lo, hi - lo,
-                                 False, defer_ray[c], defer_int[c], defer_float[c], table_keys,
+    for c in prange(ray_ids.shape[0]):
+        _, _, nt, nd = walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids[c],
+                                 n_rays[c], False, defer_int[c], defer_float[c], table_keys,
                                  table_vals, block_keys, counters, False, occ_stamp, occ_bits,
                                  own_stamp[c], own_bits[c], scan_id, touched[c], 0,
                                  defer_ray[c], defer_int[c], defer_float[c], 0)

@@ -210,8 +210,9 @@ class OccupancyMap:
         n = pts.shape[0]
         kinds = np.empty(n, dtype=np.int8)
         ends = np.empty((n, 3), dtype=np.float32)
+        side = np.full(n, -1, dtype=np.int8)
         longest = K.classify_rays(org, pts, n_ret, self.min_range, self.max_range,
-                                  self.inv_resolution, kinds, ends)
+                                  self.inv_resolution, kinds, ends, side)
         self._scan_id += 1
         sid = self._scan_id
         self._counters[1] = 0
@@ -225,7 +226,7 @@ class OccupancyMap:
                 break
             self._grow(status)
         n_occupied = int(self._counters[1])
-        self._walk_free(org, ends, kinds, longest + 8, sid)
+        self._walk_free(org, ends, kinds, side, longest + 8, sid)
         n_touched = int(self._counters[1])
         args = (self._log_odds, self._known, self._hit, self._miss, self._lo, self._hi)
         if n_touched >= PARALLEL_MIN_RAYS:
@@ -275,36 +276,41 @@ class OccupancyMap:
             if start < pts.shape[0]:
                 self._grow_blocks()
 
-    def _walk_free(self, org, ends, kinds, max_steps, sid):
+    def _walk_free(self, org, ends, kinds, side, max_steps, sid):
         """Append every new free voxel of the scan to self._touched (counters[1] entries).
 
-        Large scans are walked by PARALLEL_CHUNKS threads on fixed chunks of rays without
-        creating blocks; the rays that met a missing block (the map's frontier) or a full
-        buffer are saved and finished serially, creating blocks. The union of the walks, and
-        so the map, is the same as one serial walk.
+        Large scans are walked by PARALLEL_CHUNKS threads, one half-plane of ray directions
+        each (little overlap), without creating blocks; the rays that met a missing block
+        (the map's frontier) or a full buffer are saved and finished serially, creating
+        blocks. The union of the walks, and so the map, is the same as one serial walk.
         """
         n = kinds.shape[0]
-        no_rays = np.zeros(1, dtype=np.int64)
         no_int = np.zeros((1, K.DEFER_INTS), dtype=np.int64)
         no_float = np.zeros((1, K.DEFER_FLOATS), dtype=np.float64)
+        no_rays = np.zeros(1, dtype=np.int64)
+        groups = [np.flatnonzero(side == g) for g in range(PARALLEL_CHUNKS)]
         if n >= PARALLEL_MIN_RAYS:
             c = PARALLEL_CHUNKS
-            chunk = n // c + 1
+            longest_group = max(len(g) for g in groups) + 1
+            ray_ids = np.zeros((c, longest_group), dtype=np.int64)
+            n_rays = np.array([len(g) for g in groups], dtype=np.int64)
+            for k, g in enumerate(groups):
+                ray_ids[k, :len(g)] = g
             pool = self._block_keys.shape[0]
             if self._chunk_stamp.shape != (c, pool):
                 self._chunk_stamp = np.zeros((c, pool), dtype=np.int64)
                 self._chunk_bits = np.zeros((c, pool * K.BLOCK_VOXELS // 64), dtype=np.int64)
             n_chunk = np.zeros(c, dtype=np.int64)
             n_defer = np.zeros(c, dtype=np.int64)
-            d_ray = np.empty((c, chunk), dtype=np.int64)
-            d_int = np.empty((c, chunk, K.DEFER_INTS), dtype=np.int64)
-            d_float = np.empty((c, chunk, K.DEFER_FLOATS), dtype=np.float64)
+            d_ray = np.empty((c, longest_group), dtype=np.int64)
+            d_int = np.empty((c, longest_group, K.DEFER_INTS), dtype=np.int64)
+            d_float = np.empty((c, longest_group, K.DEFER_FLOATS), dtype=np.float64)
             K.walk_rays_parallel(org, ends, kinds, self.resolution, self.inv_resolution,
-                                 max_steps, self._table_keys, self._table_vals,
-                                 self._block_keys, self._counters, self._block_stamp,
-                                 self._scan_bits.reshape(-1), self._chunk_stamp,
-                                 self._chunk_bits, sid, self._chunk_touched, n_chunk, d_ray,
-                                 d_int, d_float, n_defer)
+                                 max_steps, ray_ids, n_rays, self._table_keys,
+                                 self._table_vals, self._block_keys, self._counters,
+                                 self._block_stamp, self._scan_bits.reshape(-1),
+                                 self._chunk_stamp, self._chunk_bits, sid, self._chunk_touched,
+                                 n_chunk, d_ray, d_int, d_float, n_defer)
             if n_chunk.max() == self._chunk_touched.shape[1]:   # next scan: a bigger buffer
                 self._chunk_touched_next = 2 * self._chunk_touched.shape[1]
             while self._touched.shape[0] < self._counters[1] + n_chunk.sum():
@@ -315,23 +321,25 @@ class OccupancyMap:
             jobs = (np.concatenate([d_ray[k, :n_defer[k]] for k in range(c)]),
                     np.concatenate([d_int[k, :n_defer[k]] for k in range(c)]),
                     np.concatenate([d_float[k, :n_defer[k]] for k in range(c)]))
-            from_saved, first, n_jobs = True, 0, len(jobs[0])
-            self.last_deferred_rays = n_jobs
+            from_saved = True
+            self.last_deferred_rays = len(jobs[0])
             if self._chunk_touched.shape[1] < self._chunk_touched_next:
                 self._chunk_touched = np.empty((c, self._chunk_touched_next), dtype=np.int64)
         else:
-            jobs = (no_rays, no_int, no_float)
-            from_saved, first, n_jobs = False, 0, n
+            jobs = (np.flatnonzero(side >= 0), no_int, no_float)
+            from_saved = False
+        n_jobs = len(jobs[0])
         done = 0
         while done < n_jobs:
-            saved = tuple(a[done:] for a in jobs) if from_saved else jobs
+            ids = jobs[0][done:]
+            saved = (jobs[1][done:], jobs[2][done:]) if from_saved else (no_int, no_float)
             bits = self._scan_bits.reshape(-1)
             status, job, nt, _ = K.walk_rays(
-                org, ends, kinds, self.resolution, self.inv_resolution, max_steps,
-                first + (0 if from_saved else done), n_jobs - done, from_saved, *saved,
-                self._table_keys, self._table_vals, self._block_keys, self._counters, True,
-                self._block_stamp, bits, self._block_stamp, bits, sid, self._touched,
-                int(self._counters[1]), no_rays, no_int, no_float, 0)
+                org, ends, kinds, self.resolution, self.inv_resolution, max_steps, ids,
+                n_jobs - done, from_saved, *saved, self._table_keys, self._table_vals,
+                self._block_keys, self._counters, True, self._block_stamp, bits,
+                self._block_stamp, bits, sid, self._touched, int(self._counters[1]),
+                no_rays, no_int, no_float, 0)
             self._counters[1] = nt
             done += job
             if status != K.DONE:
