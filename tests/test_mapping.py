@@ -389,8 +389,9 @@ def test_probe_matches_expected_gain_and_realized_gain_is_entropy_change():
     # were known already (newly known voxels enter the total, unknown ones are not in it)
     h_touched_after = np.array([ent(prob(v)) for v in m.log_odds(touched_centers)])
     delta = m.stats()["entropy_bits"] - stats_before["entropy_bits"]
+    # the map keeps its total in units of 2^-32 bit: at most one unit of rounding a voxel
     assert delta == pytest.approx(h_touched_after.sum() - h_touched_before[was_known].sum(),
-                                  abs=1e-7)
+                                  abs=len(touched_centers) * 2.0 ** -32 + 1e-9)
     assert m.stats()["known"] - stats_before["known"] == np.count_nonzero(~was_known)
     idx_now, p_now = m.known_voxels()
     h_now = {tuple(k): ent(p) for k, p in zip(idx_now, p_now)}
@@ -488,14 +489,16 @@ def test_parallel_walk_gives_the_serial_map(monkeypatch):
     one = OccupancyMap(resolution=0.2, max_range=8.0)
     monkeypatch.setattr(occupancy, "PARALLEL_MIN_RAYS", 10 ** 9)
     one.integrate(*scans[0])
-    assert one.recount() == maps[2].recount()
+    keys = ("known", "occupied", "entropy_bits")
+    assert [one.stats()[k] for k in keys] == [maps[2].stats()[k] for k in keys]
     (ia, pa), (ib, pb) = maps[0].known_voxels(), maps[1].known_voxels()
     oa, ob = np.lexsort(ia.T), np.lexsort(ib.T)
     np.testing.assert_array_equal(ia[oa], ib[ob])
     np.testing.assert_array_equal(pa[oa], pb[ob])
     sa, sb = maps[0].stats(), maps[1].stats()
+    # integer totals: the entropy is the same to the last bit, not merely close
     assert sa["known"] == sb["known"] and sa["occupied"] == sb["occupied"]
-    assert sa["entropy_bits"] == pytest.approx(sb["entropy_bits"], rel=1e-12)
+    assert sa["entropy_bits"] == sb["entropy_bits"]
     ref = RefMap(0.2, 8.0)
     for o, pts in scans:
         ref.integrate(np.broadcast_to(o, pts.shape), pts)

@@ -524,6 +524,15 @@ def memo_index(L):
     return np.int64(abs(np.float64(L)) * 4099.37) & (ENTROPY_CACHE - 1)
 
 
+ENTROPY_UNITS_PER_BIT = 2.0 ** 32
+
+
+@njit(cache=True)
+def entropy_fixed(h):
+    """Entropy in bits as an integer number of 2^-32 bit (rounded), for order-free totals."""
+    return np.int64(h * ENTROPY_UNITS_PER_BIT + 0.5)
+
+
 @njit(cache=True)
 def updated(log_odds, delta, lo, hi):
     """One clamped log-odds update in float32, as OctoMap's updateNodeLogOdds."""
@@ -540,7 +549,8 @@ def apply_updates(touched, first, last, n_occupied, log_odds, known, hit, miss, 
                   cache_l, cache_h):
     """Apply hit to touched[:n_occupied] and miss to the rest, entries first .. last-1.
 
-    totals (float64) gets the changes of [known, occupied, entropy_bits of known voxels].
+    totals (int64) gets the changes of [known, occupied, entropy of known voxels in units
+    of 2^-32 bit] (integers add up the same in any order: totals never depend on threads).
     log_odds / known are (blocks, 512); hit, miss, lo, hi float32.
     """
     for t in range(first, last):
@@ -553,11 +563,11 @@ def apply_updates(touched, first, last, n_occupied, log_odds, known, hit, miss, 
             if cache_l[m] != before:
                 cache_l[m] = before
                 cache_h[m] = entropy_bits(probability_of(before))
-            totals[2] -= cache_h[m]
+            totals[2] -= entropy_fixed(cache_h[m])
             if before > 0:
-                totals[1] -= 1.0
+                totals[1] -= 1
         else:
-            totals[0] += 1.0
+            totals[0] += 1
             known[slot, loc] = 1
         after = updated(before, hit if t < n_occupied else miss, lo, hi)
         log_odds[slot, loc] = after
@@ -565,9 +575,9 @@ def apply_updates(touched, first, last, n_occupied, log_odds, known, hit, miss, 
         if cache_l[m] != after:
             cache_l[m] = after
             cache_h[m] = entropy_bits(probability_of(after))
-        totals[2] += cache_h[m]
+        totals[2] += entropy_fixed(cache_h[m])
         if after > 0:
-            totals[1] += 1.0
+            totals[1] += 1
 
 
 @njit(cache=True, parallel=True)
@@ -579,7 +589,7 @@ def apply_updates_parallel(touched, n_touched, n_occupied, log_odds, known, hit,
     """
     n_chunks = chunk_totals.shape[0]
     for c in prange(n_chunks):
-        chunk_totals[c, :] = 0.0
+        chunk_totals[c, :] = 0
         apply_updates(touched, n_touched * c // n_chunks, n_touched * (c + 1) // n_chunks,
                       n_occupied, log_odds, known, hit, miss, lo, hi, chunk_totals[c],
                       cache_l[c], cache_h[c])
@@ -786,14 +796,14 @@ def set_voxels(points, values, inv_res, table_keys, table_vals, block_keys, coun
             return i
         loc = local_index(ix, iy, iz)
         if known[slot, loc]:
-            totals[2] -= entropy_bits(probability_of(log_odds[slot, loc]))
+            totals[2] -= entropy_fixed(entropy_bits(probability_of(log_odds[slot, loc])))
             if log_odds[slot, loc] > 0:
-                totals[1] -= 1.0
+                totals[1] -= 1
         else:
-            totals[0] += 1.0
+            totals[0] += 1
             known[slot, loc] = 1
         log_odds[slot, loc] = values[i]
-        totals[2] += entropy_bits(probability_of(values[i]))
+        totals[2] += entropy_fixed(entropy_bits(probability_of(values[i])))
         if values[i] > 0:
-            totals[1] += 1.0
+            totals[1] += 1
     return points.shape[0]

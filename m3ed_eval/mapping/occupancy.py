@@ -138,7 +138,7 @@ class OccupancyMap:
         self._block_stamp = np.zeros(n, dtype=np.int64)
         self._scan_bits = np.zeros((n, K.BLOCK_VOXELS // 64), dtype=np.int64)
         self._entropy_cache = K.new_entropy_cache(PARALLEL_CHUNKS)
-        self._chunk_totals = np.zeros((PARALLEL_CHUNKS, 3), dtype=np.float64)
+        self._chunk_totals = np.zeros((PARALLEL_CHUNKS, 3), dtype=np.int64)
         self._chunk_stamp = np.zeros((0, 0), dtype=np.int64)   # parallel walkers' own sets
         self._chunk_bits = np.zeros((0, 0), dtype=np.int64)
         self._chunk_touched = np.empty((PARALLEL_CHUNKS, 1 << 19), dtype=np.int64)
@@ -146,7 +146,9 @@ class OccupancyMap:
         self.last_deferred_rays = 0
         self._touched = np.empty(1 << 18, dtype=np.int64)
         self._counters = np.zeros(2, dtype=np.int64)   # [blocks in use, touched entries]
-        self._totals = np.zeros(3, dtype=np.float64)   # [known, occupied, entropy bits]
+        # [known, occupied, entropy of known voxels in 2^-32 bit]: integers, so the totals
+        # are the same whatever order (serial or threads) the voxels were updated in
+        self._totals = np.zeros(3, dtype=np.int64)
         self._scan_id = 0
         self.scans_integrated = 0
 
@@ -234,7 +236,7 @@ class OccupancyMap:
                                      self._chunk_totals, *self._entropy_cache)
             self._totals += self._chunk_totals.sum(axis=0)
         else:
-            self._chunk_totals[0] = 0.0
+            self._chunk_totals[0] = 0
             K.apply_updates(self._touched, 0, n_touched, n_occupied, *args,
                             self._chunk_totals[0], self._entropy_cache[0][0],
                             self._entropy_cache[1][0])
@@ -404,7 +406,8 @@ class OccupancyMap:
     # ---- summaries and export ------------------------------------------------------------
     def stats(self) -> dict:
         """known, occupied, free voxel counts, entropy_bits (sum of H over known voxels), bytes."""
-        known, occupied, entropy = self._totals
+        known, occupied, entropy_units = (int(v) for v in self._totals)
+        entropy = entropy_units / K.ENTROPY_UNITS_PER_BIT
         nbytes = sum(a.nbytes for a in (self._table_keys, self._table_vals, self._block_keys,
                                         self._log_odds, self._known, self._block_stamp,
                                         self._scan_bits, self._touched, self._chunk_stamp,
