@@ -10,7 +10,7 @@ from m3ed_eval.mapping import OccupancyMap
 octomap = pytest.importorskip("octomap")
 
 RES = 0.2
-MAX_RANGE = 15.0
+MAX_RANGE = 25.0
 OCTO_TREE_DEPTH = 16
 
 
@@ -80,7 +80,7 @@ def octomap_voxels(tree):
 
 @pytest.fixture(scope="module")
 def both_maps():
-    scans = synthetic_scans(n_scans=6, columns=512)
+    scans = synthetic_scans(n_scans=6, columns=2048)
     tree = octomap.OcTree(RES)      # OctoMap's default sensor model and clamping
     ours = OccupancyMap(resolution=RES, max_range=MAX_RANGE, prob_hit=tree.getProbHit(),
                         prob_miss=tree.getProbMiss(), clamp_min=tree.getClampingThresMin(),
