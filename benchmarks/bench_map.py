@@ -62,10 +62,11 @@ def main():
     from m3ed_eval.mapping import OccupancyMap
     warm = OccupancyMap(resolution=args.resolution, max_range=args.max_range)
     o, p, d = sweeps[0]
-    pr = warm.probe_rays(o, d[:8])
-    warm.integrate(o, p[:64])          # the serial kernels
-    warm.integrate(o, p)               # the parallel ones (and the thread pool)
+    pr = warm.probe_rays(o, d[:8])     # the serial kernels
+    warm.integrate(o, p[:64])
     pr.realized_gain(warm)
+    warm.probe_rays(o, d[:args.rays])  # the parallel ones (and the thread pool)
+    warm.integrate(o, p)
     warm.stats()
     cold_s = time.perf_counter() - t0
     del warm

@@ -503,3 +503,24 @@ def test_parallel_walk_gives_the_serial_map(monkeypatch):
     for o, pts in scans:
         ref.integrate(np.broadcast_to(o, pts.shape), pts)
     assert_same_as_ref(maps[1], ref)
+
+
+def test_parallel_gain_rays_equal_serial(monkeypatch):
+    import m3ed_eval.mapping.occupancy as occupancy
+    rng = np.random.default_rng(8)
+    m = OccupancyMap(resolution=0.2, max_range=6.0)
+    m.integrate([0.1, 0.2, 0.3], rng.normal(size=(3000, 3)) * 3)
+    origins = rng.uniform(-1, 1, (301, 3))
+    dirs = rng.normal(size=(301, 3))
+    probes = []
+    for min_rays in (10 ** 9, 16):
+        monkeypatch.setattr(occupancy, "PARALLEL_MIN_GAIN_RAYS", min_rays)
+        probes.append(m.probe_rays(origins, dirs))
+        np.testing.assert_array_equal(m.expected_gain(origins, dirs), probes[-1].expected_gain)
+    m.integrate([0.0, 0.0, 0.0], rng.normal(size=(3000, 3)) * 4)
+    a, b = probes
+    np.testing.assert_array_equal(a.expected_gain, b.expected_gain)
+    np.testing.assert_array_equal(a.voxel_counts, b.voxel_counts)
+    np.testing.assert_array_equal(a.realized_gain(m), b.realized_gain(m))
+    for j in (0, 150, 151, 300):
+        np.testing.assert_array_equal(a.voxel_indices(j), b.voxel_indices(j))

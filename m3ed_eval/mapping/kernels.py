@@ -723,6 +723,28 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
     return pos
 
 
+@njit(cache=True, parallel=True)
+def gain_rays_parallel(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds,
+                       known, hit, miss, lo, hi, record, gains, counts, rec_block, rec_local,
+                       rec_h, offsets, span, used, cache_l, cache_h):
+    """gain_rays on fixed contiguous halves of the rays (one memo row each) in parallel.
+
+    Half c records from rec_*[first_c * span] on and writes its offsets (relative to its own
+    records) to offsets[first_c + c : last_c + c + 1]; used[c] gets its record count.
+    """
+    k = dirs.shape[0]
+    n_chunks = used.shape[0]
+    for c in prange(n_chunks):
+        a = k * c // n_chunks
+        b = k * (c + 1) // n_chunks
+        r0 = a * span if record else 0
+        r1 = b * span if record else 1
+        used[c] = gain_rays(origins[a:b], dirs[a:b], max_range, res, inv_res, table_keys,
+                            table_vals, log_odds, known, hit, miss, lo, hi, record, gains[a:b],
+                            counts[a:b], rec_block[r0:r1], rec_local[r0:r1], rec_h[r0:r1],
+                            offsets[a + c:b + c + 1], cache_l[c], cache_h[c])
+
+
 @njit(cache=True)
 def realized_from_record(offsets, rec_block, rec_local, rec_h, table_keys, table_vals,
                          log_odds, known, out, cache_l, cache_h):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from m3ed_eval.errors import InputError
@@ -15,6 +16,7 @@ from m3ed_eval.mapping import kernels as K
 
 PARALLEL_CHUNKS = 2        # fixed, so that results never depend on the thread count
 PARALLEL_MIN_RAYS = 4096   # below this one serial walk is faster than starting threads
+PARALLEL_MIN_GAIN_RAYS = 256
 
 
 def logodds(p: float) -> np.float32:
@@ -231,7 +233,7 @@ class OccupancyMap:
         self._walk_free(org, ends, kinds, side, longest + 8, sid)
         n_touched = int(self._counters[1])
         args = (self._log_odds, self._known, self._hit, self._miss, self._lo, self._hi)
-        if n_touched >= PARALLEL_MIN_RAYS:
+        if n_touched >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
             K.apply_updates_parallel(self._touched, n_touched, n_occupied, *args,
                                      self._chunk_totals, *self._entropy_cache)
             self._totals += self._chunk_totals.sum(axis=0)
@@ -291,7 +293,7 @@ class OccupancyMap:
         no_float = np.zeros((1, K.DEFER_FLOATS), dtype=np.float64)
         no_rays = np.zeros(1, dtype=np.int64)
         groups = [np.flatnonzero(side == g) for g in range(PARALLEL_CHUNKS)]
-        if n >= PARALLEL_MIN_RAYS:
+        if n >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
             c = PARALLEL_CHUNKS
             longest_group = max(len(g) for g in groups) + 1
             ray_ids = np.zeros((c, longest_group), dtype=np.int64)
@@ -375,17 +377,33 @@ class OccupancyMap:
         k = d.shape[0]
         gains = np.empty(k, dtype=np.float64)
         counts = np.empty(k, dtype=np.int64)
-        offsets = np.empty(k + 1, dtype=np.int64)
         span = 3 * (int(math.ceil(self.max_range * self.inv_resolution)) + 2) + 8
         cap = k * span if record else 1
         rec_block = np.empty(cap, dtype=np.int64)
         rec_local = np.empty(cap, dtype=np.int16)
         rec_h = np.empty(cap, dtype=np.float64)
-        used = K.gain_rays(o, d, self.max_range, self.resolution, self.inv_resolution,
-                           self._table_keys, self._table_vals, self._log_odds, self._known,
-                           self._hit, self._miss, self._lo, self._hi, record, gains, counts,
-                           rec_block, rec_local, rec_h, offsets, self._entropy_cache[0][0],
-                           self._entropy_cache[1][0])
+        args = (o, d, self.max_range, self.resolution, self.inv_resolution, self._table_keys,
+                self._table_vals, self._log_odds, self._known, self._hit, self._miss, self._lo,
+                self._hi, record, gains, counts, rec_block, rec_local, rec_h)
+        if k >= PARALLEL_MIN_GAIN_RAYS and numba.get_num_threads() > 1:
+            c = PARALLEL_CHUNKS
+            raw = np.empty(k + c, dtype=np.int64)
+            used = np.zeros(c, dtype=np.int64)
+            K.gain_rays_parallel(*args, raw, span, used, *self._entropy_cache)
+            if not record:
+                return gains, counts
+            parts_off, parts = [np.zeros(1, dtype=np.int64)], []
+            base = 0
+            for q in range(c):
+                a, b = k * q // c, k * (q + 1) // c
+                parts_off.append(raw[a + q + 1:b + q + 1] + base)
+                parts.append(slice(a * span, a * span + used[q]))
+                base += used[q]
+            offsets = np.concatenate(parts_off)
+            rec = [np.concatenate([r[sl] for sl in parts]) for r in (rec_block, rec_local, rec_h)]
+            return RayProbe(gains, counts, offsets, *rec)
+        offsets = np.empty(k + 1, dtype=np.int64)
+        used = K.gain_rays(*args, offsets, self._entropy_cache[0][0], self._entropy_cache[1][0])
         if record:
             return RayProbe(gains, counts, offsets, rec_block[:used].copy(),
                             rec_local[:used].copy(), rec_h[:used].copy())
