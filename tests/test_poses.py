@@ -5,7 +5,13 @@ Truth comes from Rodrigues' formula and constant-velocity kinematics, not from t
 import numpy as np
 import pytest
 
-from m3ed_eval.datasets.poses import PoseTable, invert_rigid, matrix_to_quaternion, quaternion_to_matrix
+from m3ed_eval.datasets.poses import (
+    PoseTable,
+    column_poses,
+    invert_rigid,
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+)
 from m3ed_eval.errors import InputError
 
 
@@ -163,3 +169,18 @@ def test_bad_tables_raise_input_error_naming_the_source(defect, words, inverse):
         build(ts, T, source=source)
     message = str(err.value)
     assert source in message and words in message and "\n" not in message
+
+
+def test_column_poses_deskewed_skewed_and_outside():
+    # x(t) = 2 m/s * t, table from 0 to 1 s: the closed form is the pose at each column's time.
+    ts = np.array([0.0, 1e6])
+    table = PoseTable(ts, np.stack([rigid(np.eye(3), [0, 0, 0]), rigid(np.eye(3), [2.0, 0, 0])]))
+    cols = np.linspace(0.2e6, 0.3e6, 5)
+    deskewed = column_poses(table, cols, ts_end_us=0.3e6, deskew=True)
+    np.testing.assert_allclose(deskewed[:, 0, 3], 2.0 * cols / 1e6, atol=1e-12)
+    skewed = column_poses(table, cols, ts_end_us=0.3e6, deskew=False)
+    np.testing.assert_allclose(skewed[:, 0, 3], 0.6, atol=1e-12)
+    assert column_poses(table, cols + 0.75e6, ts_end_us=1.05e6, deskew=True) is None
+    # without deskew only ts_end must be covered
+    assert column_poses(table, np.array([-0.05e6, 0.05e6]), ts_end_us=0.05e6, deskew=False) is not None
+    assert column_poses(table, np.array([-0.05e6, 0.05e6]), ts_end_us=0.05e6, deskew=True) is None

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
-from .poses import PoseTable
+from .poses import PoseTable, column_poses
 from .scan import Scan
 
 __all__ = ["M3EDDataset", "M3EDWriter", "write_pose_file", "pose_path_for", "read_pose_table"]
@@ -219,17 +219,10 @@ class M3EDDataset:
                     continue
                 ts_start_us, ts_end_us = int(self.ts_start_us[i]), int(self.ts_end_us[i])
                 column_ts_us = self._column_times_us(sweep, float(ts_start_us), float(ts_end_us))
-                if self.deskew:
-                    t0, t1 = float(column_ts_us.min()), float(column_ts_us.max())
-                else:
-                    t0 = t1 = float(ts_end_us)
-                if not self.poses.covers(t0, t1):
+                poses_per_column = column_poses(self.poses, column_ts_us, ts_end_us, self.deskew)
+                if poses_per_column is None:
                     self._skip("outside_pose_table")
                     continue
-                if self.deskew:
-                    column_poses = self.poses.interpolate(column_ts_us)
-                else:
-                    column_poses = np.repeat(self.poses.interpolate([t1]), info.w, axis=0)
                 valid = sweep.valid
                 yield Scan(
                     index=int(i),
@@ -239,7 +232,7 @@ class M3EDDataset:
                     range_m=np.where(valid, sweep.range_mm * 0.001, 0.0),
                     valid=valid,
                     column_ts_us=column_ts_us,
-                    column_poses=column_poses,
+                    column_poses=poses_per_column,
                     lut_direction=direction,
                     lut_offset=offset,
                     extra={

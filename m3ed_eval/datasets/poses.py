@@ -166,3 +166,19 @@ def check_rigid(T: np.ndarray, source: str, name: str = "pose") -> None:
             f"{source}: {name} {k} is not a rigid transform (|R^T R - I| = {ortho[k]:.2g}, "
             f"det R = {det[k]:.6g}, last row {T[k, 3].tolist()})"
         )
+
+
+def column_poses(poses: PoseTable, column_ts_us: np.ndarray, ts_end_us: float, deskew: bool) -> np.ndarray | None:
+    """T_world_sensor per column (w, 4, 4), or None when the scan's time leaves the pose table.
+
+    With deskew each column gets the pose at its own time and the whole column-time span must be
+    covered; without, every column gets the pose at `ts_end_us`. Nothing is ever extrapolated.
+    """
+    column_ts_us = np.asarray(column_ts_us, dtype=np.float64)
+    if deskew:
+        if not poses.covers(float(column_ts_us.min()), float(column_ts_us.max())):
+            return None
+        return poses.interpolate(column_ts_us)
+    if not poses.covers(float(ts_end_us), float(ts_end_us)):
+        return None
+    return np.repeat(poses.interpolate([float(ts_end_us)]), len(column_ts_us), axis=0)

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import InputError
 from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
-from .poses import PoseTable, invert_rigid
+from .poses import PoseTable, column_poses, invert_rigid
 from .rosbag_cloud import parse_cloud
 from .rosbag_io import (
     CLOUD_TYPE,
@@ -388,17 +388,10 @@ class RosbagDataset:
         """A Scan with per-column poses, or None (counted) when its time leaves the pose table."""
         ts_start_us = int(math.floor(float(column_ts_us.min())))
         ts_end_us = int(math.ceil(float(column_ts_us.max())))
-        if self.deskew:
-            t0, t1 = float(column_ts_us.min()), float(column_ts_us.max())
-        else:
-            t0 = t1 = float(ts_end_us)
-        if not self.poses.covers(t0, t1):
+        poses_per_column = column_poses(self.poses, column_ts_us, ts_end_us, self.deskew)
+        if poses_per_column is None:
             self._skip("outside_pose_table")
             return None
-        if self.deskew:
-            column_poses = self.poses.interpolate(column_ts_us)
-        else:
-            column_poses = np.repeat(self.poses.interpolate([t1]), len(column_ts_us), axis=0)
         return Scan(
             index=int(k),
             ts_start_us=ts_start_us,
@@ -407,7 +400,7 @@ class RosbagDataset:
             range_m=range_m,
             valid=valid,
             column_ts_us=np.asarray(column_ts_us, dtype=np.float64),
-            column_poses=column_poses,
+            column_poses=poses_per_column,
             lut_direction=direction,
             lut_offset=offset,
             extra=extra,
