@@ -174,7 +174,7 @@ def test_bad_tables_raise_input_error_naming_the_source(defect, words, inverse):
 def test_column_poses_deskewed_skewed_and_outside():
     # x(t) = 2 m/s * t, table from 0 to 1 s: the closed form is the pose at each column's time.
     ts = np.array([0.0, 1e6])
-    table = PoseTable(ts, np.stack([rigid(np.eye(3), [0, 0, 0]), rigid(np.eye(3), [2.0, 0, 0])]))
+    table = PoseTable(ts, rigid(np.stack([np.eye(3)] * 2), [[0, 0, 0], [2.0, 0, 0]]))
     cols = np.linspace(0.2e6, 0.3e6, 5)
     deskewed = column_poses(table, cols, ts_end_us=0.3e6, deskew=True)
     np.testing.assert_allclose(deskewed[:, 0, 3], 2.0 * cols / 1e6, atol=1e-12)
