@@ -7,6 +7,23 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _valid_rays_world(xyz, valid, poses, points_out, origins_out):
+    """Valid pixels, row-major, to world points and their column's sensor origin."""
+    h, w = valid.shape
+    n = 0
+    for i in range(h):
+        for j in range(w):
+            if not valid[i, j]:
+                continue
+            x, y, z = xyz[i, j, 0], xyz[i, j, 1], xyz[i, j, 2]
+            for a in range(3):
+                points_out[n, a] = poses[j, a, 0] * x + poses[j, a, 1] * y + poses[j, a, 2] * z + poses[j, a, 3]
+                origins_out[n, a] = poses[j, a, 3]
+            n += 1
 
 
 @dataclass
@@ -32,6 +49,7 @@ class Scan:
     lut_direction: np.ndarray | None = None
     lut_offset: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    _rays_world: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -41,17 +59,28 @@ class Scan:
     def n_points(self) -> int:
         return int(np.count_nonzero(self.valid))
 
+    def _world(self) -> tuple[np.ndarray, np.ndarray]:
+        # computed once per scan: the pipeline asks for points and origins of the same scan
+        if self._rays_world is None:
+            n = self.n_points
+            points, origins = np.empty((n, 3)), np.empty((n, 3))
+            _valid_rays_world(
+                np.ascontiguousarray(self.xyz, dtype=np.float64),
+                np.ascontiguousarray(self.valid, dtype=np.bool_),
+                np.ascontiguousarray(self.column_poses, dtype=np.float64),
+                points,
+                origins,
+            )
+            self._rays_world = (points, origins)
+        return self._rays_world
+
     def points_world(self) -> np.ndarray:
-        """The valid returns (N, 3) in the world frame, row-major order of `valid`."""
-        rows, cols = np.nonzero(self.valid)
-        T = self.column_poses[cols]
-        p = self.xyz[rows, cols]
-        return np.einsum("nij,nj->ni", T[:, :3, :3], p) + T[:, :3, 3]
+        """The valid returns (N, 3) in the world frame, row-major order of `valid` (do not modify)."""
+        return self._world()[0]
 
     def origins_world(self) -> np.ndarray:
-        """The sensor origin (N, 3) in the world frame for each valid return, same order."""
-        _, cols = np.nonzero(self.valid)
-        return self.column_poses[cols, :3, 3].copy()
+        """The sensor origin (N, 3) in the world frame for each valid return, same order (do not modify)."""
+        return self._world()[1]
 
     def directions_sensor(self) -> np.ndarray:
         """Unit beam directions (h, w, 3) in the sensor frame; zero where none is known."""
