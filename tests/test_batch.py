@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from cli_helpers import cli
 
 from m3ed_eval.batch import load_manifest, mean_std, run_job
 from m3ed_eval.cli import main
@@ -26,14 +27,6 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = REPO / "cli"
 TINY = "rays = 64\nmax_range = 20.0\n"
 DETERMINISTIC_OUTPUTS = ("steps.csv", "summary.csv", "config.json")
-
-
-def cli(argv, capsys):
-    """Run the console entry point in this process; (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as exit_info:
-        main(["-q", *argv])
-    captured = capsys.readouterr()
-    return exit_info.value.code, captured.out, captured.err
 
 
 @pytest.fixture(scope="module")

@@ -7,20 +7,13 @@ from __future__ import annotations
 import csv
 
 import pytest
+from cli_helpers import cli
 
-from m3ed_eval.cli import main
 from m3ed_eval.pipeline import RunConfig, run_evaluation
 
 matplotlib = pytest.importorskip("matplotlib")
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def cli(argv, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        main(["-q", *argv])
-    captured = capsys.readouterr()
-    return exit_info.value.code, captured.out, captured.err
 
 
 @pytest.fixture(scope="module")
