@@ -19,7 +19,10 @@ from .errors import InputError, RunFailed
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars.")
 @click.pass_context
 def cli(ctx: click.Context, debug: bool, quiet: bool) -> None:
-    """Offline evaluator of expected vs realized LiDAR information gain (M3ED, ROS bags)."""
+    """Offline evaluator of expected vs realized LiDAR information gain (M3ED, ROS bags).
+
+    --quiet and --debug may also be given after the command.
+    """
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
     ctx.obj["quiet"] = quiet
@@ -71,11 +74,9 @@ def info(data: str, poses: str | None, deskew: bool, as_json: bool, **bag_option
     """Describe a recording: sensor, mode, profile, sweeps, duration, pose coverage, skips."""
     import json
 
-    from .datasets import is_rosbag, open_dataset
+    from .datasets import open_dataset
 
     options = {"deskew": deskew, **{k: v for k, v in bag_options.items() if v is not None}}
-    if "metadata_path" in options and not is_rosbag(data):
-        raise InputError(f"{data}: --metadata only applies to ROS bags (M3ED files carry /ouster/metadata)")
     if poses is not None:
         options["pose_path"] = poses
     description = open_dataset(data, **options).describe()
@@ -147,6 +148,7 @@ def run_options(func):
         click.option("--pose-topic", default=None, help="Bags: the pose topic."),
         click.option("--world-frame", default=None, help="Bags: the TF world frame."),
         click.option("--extrinsic", type=click.Path(path_type=str), default=None, help="Bags: sensor extrinsic file."),
+        click.option("--metadata", type=click.Path(path_type=str), default=None, help="Bags: Ouster metadata JSON file."),
     ]
     for option in reversed(options):
         func = option(func)
@@ -241,14 +243,21 @@ def convert(ctx, bag, out_prefix, lidar_topic, pose_topic, world_frame, extrinsi
     click.echo(f"wrote {summary['poses']} ({summary['pose_count']} poses from {summary['pose_source']}, world = first sweep's sensor frame)")
 
 
-def _debug_requested(argv: list[str]) -> bool:
-    return "--debug" in argv
+GLOBAL_FLAGS = ("--debug", "--quiet", "-q")
+
+
+def _hoist_global_flags(argv: list[str]) -> list[str]:
+    """Let `apgame-eval run X --quiet` mean `apgame-eval --quiet run X` (flags before a `--` only)."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    head = argv[:cut]
+    flags = [a for a in head if a in GLOBAL_FLAGS]
+    return flags + [a for a in head if a not in GLOBAL_FLAGS] + argv[cut:]
 
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the click group, map exceptions to exit codes."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = _debug_requested(argv)
+    argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
+    debug = "--debug" in argv
     try:
         cli.main(args=argv, prog_name="apgame-eval", standalone_mode=False)
     except click.exceptions.Exit as exc:

@@ -90,6 +90,7 @@ class RunConfig:
     pose_topic: str | None = None
     world_frame: str | None = None
     extrinsic: str | None = None
+    metadata: str | None = None
 
     def validated(self) -> "RunConfig":
         """A copy with names normalised; InputError naming the option for any bad value."""
@@ -135,7 +136,7 @@ class RunConfig:
         return dict(
             pose_path=self.poses, deskew=self.deskew, start=self.start, stop=self.stop, step=self.step,
             lidar_topic=self.lidar_topic, pose_topic=self.pose_topic, world_frame=self.world_frame,
-            extrinsic=self.extrinsic,
+            extrinsic=self.extrinsic, metadata_path=self.metadata,
         )
 
 

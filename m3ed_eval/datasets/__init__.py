@@ -11,6 +11,15 @@ from .scan import Scan
 
 __all__ = ["Scan", "open_dataset", "is_rosbag"]
 
+# reader keyword -> command-line option, for the options only bag readers take
+BAG_ONLY_OPTIONS = {
+    "lidar_topic": "lidar-topic",
+    "pose_topic": "pose-topic",
+    "world_frame": "world-frame",
+    "extrinsic": "extrinsic",
+    "metadata_path": "metadata",
+}
+
 
 def is_rosbag(path: str | Path) -> bool:
     """A ROS 1 `.bag` file, a ROS 2 bag folder (metadata.yaml) or a single `.mcap`/`.db3` file."""
@@ -24,7 +33,7 @@ def open_dataset(path: str | Path, **options):
     """Open `path` with the reader its kind calls for; `options` are the reader's keywords.
 
     M3ED readers take pose_path, deskew, start, stop, step; bag readers also take lidar_topic,
-    pose_topic, world_frame, extrinsic. Options a reader does not know are an InputError.
+    pose_topic, world_frame, extrinsic, metadata_path. Options a reader does not know are an InputError.
     """
     p = Path(path)
     if not p.exists():
@@ -33,10 +42,11 @@ def open_dataset(path: str | Path, **options):
         from .rosbag import RosbagDataset
 
         return RosbagDataset(p, **options)
-    bag_only = {k for k in ("lidar_topic", "pose_topic", "world_frame", "extrinsic") if options.get(k) is not None}
+    bag_only = {k for k in BAG_ONLY_OPTIONS if options.get(k) is not None}
     if bag_only:
-        raise InputError(f"{p}: option(s) {', '.join(sorted(bag_only))} only apply to ROS bags")
-    for k in ("lidar_topic", "pose_topic", "world_frame", "extrinsic"):
+        flags = ", ".join(sorted("--" + BAG_ONLY_OPTIONS[k] for k in bag_only))
+        raise InputError(f"{p}: {flags} only apply to ROS bags (M3ED files carry their own metadata and topics)")
+    for k in BAG_ONLY_OPTIONS:
         options.pop(k, None)
     from .m3ed import M3EDDataset
 
