@@ -447,6 +447,8 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
             timing_writer.write(dict(noise=noise, kind="pass", step=tally.steps, seconds=seconds,
                                      scans_per_s=tally.steps / seconds if seconds > 0 else None))
             run_pass.map = None  # only the tallies are needed from here on; free the map's memory
+            if run_pass.hindsight is not None:
+                run_pass.hindsight.close()  # keeps ℓ* and the view errors, deletes its spill file
             finished.append((run_pass, _skipped_total(pass_ds)))
             current[:] = [None, None]
             if not warned and tally.expected_count and tally.clipped_count > CLIPPED_WARN_SHARE * tally.expected_count:

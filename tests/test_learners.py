@@ -177,3 +177,174 @@ def test_bad_parameters_name_the_option():
         make_learner("ogd", ogd_lr=0.0)
     with pytest.raises(InputError, match="--learners"):
         make_learner("oracle")
+
+
+# -- hindsight with bounded memory: against a brute-force in-memory reference -------------------
+
+
+def _hindsight_reference(calls, bins, beta, horizon):
+    """Offsets (np.median per cell of r* - r), ℓ* and per-step view errors from all rays at once."""
+    cells, res, steps = [], [], []
+    for n_call, (r, r_star, s, step) in enumerate(calls):
+        r, r_star = np.clip(r, 0, beta), np.clip(r_star, 0, beta)
+        cells.append(s * bins + np.minimum(np.floor(r * bins / beta).astype(int), bins - 1))
+        res.append(r_star - r)
+        steps.append(np.full(r.size, n_call if step is None else step))
+    cells, res, steps = np.concatenate(cells), np.concatenate(res), np.concatenate(steps)
+    offsets = np.zeros(horizon * bins)
+    counts = np.bincount(cells, minlength=horizon * bins)
+    for c in np.nonzero(counts)[0]:
+        offsets[c] = np.median(res[cells == c])
+    signed = offsets[cells] - res
+    uniq, inverse = np.unique(steps, return_inverse=True)
+    views = np.abs(np.bincount(inverse, weights=signed, minlength=uniq.size))
+    return offsets.reshape(horizon, bins), float(np.sum(np.abs(signed))), views, counts
+
+
+def _awkward_gains(rng, k, bins, beta, skip_bin):
+    """Gains on cell edges, histogram edges, 0, beta, out of range and in between; never in skip_bin."""
+    pick = rng.integers(0, 5, k)
+    r = np.select(
+        [pick == 0, pick == 1, pick == 2, pick == 3],
+        [rng.integers(0, bins + 1, k) * beta / bins,  # cell edges, beta included
+         rng.integers(0, 65, k) * beta / 64,  # edges of the residual histogram
+         rng.choice([0.0, beta, -0.3 * beta, 1.4 * beta], k),
+         rng.integers(0, 4, k) * beta / 3],  # few distinct values: ties
+        rng.uniform(0, beta, k),
+    )
+    in_skip = np.minimum(np.floor(np.clip(r, 0, beta) * bins / beta), bins - 1) == skip_bin
+    r[in_skip] = (skip_bin + 1.5) * beta / bins if skip_bin + 1 < bins else 0.0
+    return r
+
+
+def _awkward_sequence(seed, bins, beta, horizon, n_calls, max_rays):
+    rng = np.random.default_rng(seed)
+    calls = []
+    for t in range(n_calls):
+        k = int(rng.integers(0, max_rays + 1))
+        r = _awkward_gains(rng, k, bins, beta, skip_bin=bins // 2)
+        r_star = np.where(rng.random(k) < 0.5, _awkward_gains(rng, k, bins, beta, skip_bin=-1),
+                          r + rng.normal(0, 0.2 * beta, k))
+        s = int(rng.integers(0, horizon))
+        step = None if seed % 2 else int(rng.integers(0, n_calls // 3 + 1))  # repeated, unordered steps
+        calls.append((r, r_star, s, step))
+    return calls
+
+
+def _assert_matches_reference(h, calls, bins, beta, horizon):
+    offsets, l_star, views, counts = _hindsight_reference(calls, bins, beta, horizon)
+    np.testing.assert_array_equal(h.offsets(), offsets)
+    # the summation order is numpy's over the whole array, so the bits are the same
+    assert h.total_loss() == l_star
+    np.testing.assert_array_equal(h.view_errors(), views)
+    assert h.n_rays == counts.sum()
+    return counts
+
+
+@pytest.mark.parametrize("seed,bins,beta,horizon", [(0, 6, 1.0, 1), (1, 12, 2.5, 3), (2, 1, 1.0, 2), (3, 100, 0.7, 1)])
+def test_bounded_hindsight_equals_brute_force_reference(seed, bins, beta, horizon, tmp_path):
+    calls = _awkward_sequence(seed, bins, beta, horizon, n_calls=40, max_rays=300)
+    h = HindsightLearner(bins, beta, horizon, spill_dir=str(tmp_path), chunk_rays=1024)
+    checkpoint = len(calls) // 2
+    for i, (r, r_star, s, step) in enumerate(calls):
+        h.update(r, r_star, s, step=step)
+        if i + 1 == checkpoint:  # answers mid-sequence, then more rays appended to the same file
+            _assert_matches_reference(h, calls[:checkpoint], bins, beta, horizon)
+    counts = _assert_matches_reference(h, calls, bins, beta, horizon)
+    seen = counts[counts > 0]
+    if bins > 1:
+        assert np.any(counts == 0) and np.any(seen % 2 == 0) and np.any(seen % 2 == 1)
+    np.testing.assert_array_equal(h.ray_losses().sum(), np.sum(h.ray_losses()))
+
+
+def test_bounded_hindsight_narrows_large_median_bins_exactly():
+    # one cell holding 300k rays: the median bin holds far more rays than are ever read back
+    rng = np.random.default_rng(4)
+    bins, beta = 2, 1.0
+    calls = [(rng.uniform(0, 0.5, 30000), rng.uniform(0, 1, 30000) ** 3, 0, None) for _ in range(10)]
+    h = HindsightLearner(bins, beta, chunk_rays=1 << 16)
+    for r, r_star, s, step in calls:
+        h.update(r, r_star, s, step=step)
+    _assert_matches_reference(h, calls, bins, beta, 1)
+
+
+def test_bounded_hindsight_narrowing_to_the_last_float(monkeypatch):
+    # nothing read back until a bin holds one value: every median comes from sub-histograms,
+    # including residuals one subnormal apart, where narrowing cannot split any further
+    import m3ed_eval.learners as learners_module
+
+    monkeypatch.setattr(learners_module, "_COLLECT_MAX", 0)
+    tiny = np.nextafter(0.0, 1.0)
+    rng = np.random.default_rng(11)
+    calls = []
+    for t in range(12):
+        k = 50
+        r = np.where(rng.random(k) < 0.5, 0.0, rng.uniform(0, 1, k))
+        r_star = np.where(r == 0.0, rng.choice([0.0, tiny, 2 * tiny, 3 * tiny], k), rng.uniform(0, 1, k))
+        calls.append((r, r_star, 0, t % 4))
+    h = HindsightLearner(3, 1.0, chunk_rays=1024)
+    for r, r_star, s, step in calls:
+        h.update(r, r_star, s, step=step)
+    _assert_matches_reference(h, calls, 3, 1.0, 1)
+
+
+def test_bounded_hindsight_empty_and_zero_ray_updates():
+    h = HindsightLearner(4, 1.0, horizon=2)
+    assert h.total_loss() == 0.0 and h.view_errors().size == 0
+    np.testing.assert_array_equal(h.offsets(), np.zeros((2, 4)))
+    h.update(np.zeros(0), np.zeros(0), 1)  # a call without rays is no view
+    h.update(np.array([0.2, 0.9]), np.array([0.5, 0.1]), 1)
+    np.testing.assert_allclose(h.offsets()[1], [0.5 - 0.2, 0.0, 0.0, 0.1 - 0.9])
+    assert h.total_loss() == 0.0
+    assert h.view_errors().shape == (1,)
+    with pytest.raises(ValueError):
+        h.update(np.array([np.nan]), np.array([0.5]))
+
+
+def test_bounded_hindsight_close_keeps_answers_and_deletes_the_file():
+    rng = np.random.default_rng(2)
+    h = HindsightLearner(5, 1.0)
+    for _ in range(5):
+        h.update(rng.uniform(0, 1, 100), rng.uniform(0, 1, 100))
+    spill = h._file
+    before = (h.offsets(), h.total_loss(), h.view_errors())
+    h.close()
+    assert spill.closed
+    np.testing.assert_array_equal(h.offsets(), before[0])
+    assert h.total_loss() == before[1]
+    np.testing.assert_array_equal(h.view_errors(), before[2])
+    with pytest.raises(ValueError, match="closed"):
+        h.update(np.array([0.1]), np.array([0.2]))
+    # without close, garbage collection deletes the file
+    g = HindsightLearner(5, 1.0)
+    g.update(np.array([0.1]), np.array([0.2]))
+    spill = g._file
+    del g
+    import gc
+
+    gc.collect()
+    assert spill.closed
+
+
+def _traced_peak_bytes(n_rays, rays_per_call=4096):
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    tracemalloc.start()
+    h = HindsightLearner(100, 1.0, chunk_rays=1 << 16)
+    for step in range(n_rays // rays_per_call):
+        r = rng.uniform(0, 1, rays_per_call)
+        h.update(r, np.clip(r + rng.normal(0, 0.2, rays_per_call), 0, 1), step=step)
+    h.total_loss(), h.view_errors(), h.offsets()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    h.close()
+    return peak
+
+
+def test_bounded_hindsight_memory_does_not_grow_with_the_rays():
+    _traced_peak_bytes(1 << 14)  # compile the kernels outside the measurement
+    small = _traced_peak_bytes(200_000)
+    large = _traced_peak_bytes(2_000_000)  # 32 MB of records if they were kept in memory
+    assert large - small < 2 * 2**20, (small, large)
+    assert large < 8 * 2**20, large
