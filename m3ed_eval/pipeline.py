@@ -191,7 +191,8 @@ class _PassTally:
     steps: int = 0
     rays: int = 0
     expected_count: int = 0
-    clipped_count: int = 0
+    clipped_count: int = 0  # expected gains above beta
+    negative_count: int = 0  # expected gains below 0 (possible: a likely hit on known-free space adds entropy)
     skipped_no_beams: int = 0
     per_learner: dict = field(default_factory=dict)
 
@@ -274,21 +275,22 @@ class _Pass:
             r_star_raw = self._to_unit(probe.realized_gain(self.map), probe.voxel_counts)
             r_star = np.clip(r_star_raw, 0.0, beta)
             self._score_and_write(scan, s, n_points, r_raw, r, r_star_raw, r_star, estimates)
-            updates.append((s, r, r_star, self.tally.steps - 1))
+            if self.hindsight is not None:  # it only records, so a pass cut short scores it on the same rays
+                self.hindsight.update(r, r_star, s, step=self.tally.steps - 1)
+            updates.append((s, r, r_star))
             now = time.perf_counter()
             self.timing_writer.write(dict(noise=self.noise, kind="step", step=self.tally.steps - 1,
                                           scan_index=scan.index, seconds=now - t0))
             t0 = now
-        for s, r, r_star, step in updates:
+        for s, r, r_star in updates:
             for learner in self.learners.values():
                 learner.update(r, r_star, s)
-            if self.hindsight is not None:
-                self.hindsight.update(r, r_star, s, step=step)
 
     def _score_and_write(self, scan, s, n_points, r_raw, r, r_star_raw, r_star, estimates):
         t = self.tally
         t.expected_count += r_raw.size
-        t.clipped_count += int(np.count_nonzero((r_raw > self.cfg.beta) | (r_raw < 0)))
+        t.clipped_count += int(np.count_nonzero(r_raw > self.cfg.beta))
+        t.negative_count += int(np.count_nonzero(r_raw < 0))
         t.rays += r.size
         step = t.steps
         t.steps += 1
@@ -320,6 +322,7 @@ class _Pass:
         common = dict(
             dataset=dataset, noise=self.noise, steps=t.steps, rays=t.rays,
             clipped_pct=100.0 * t.clipped_count / t.expected_count if t.expected_count else None,
+            negative_pct=100.0 * t.negative_count / t.expected_count if t.expected_count else None,
             skipped_scans=int(skipped_by_reader + t.skipped_no_beams), complete=complete, **params,
         )
 
@@ -454,8 +457,8 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
             if not warned and tally.expected_count and tally.clipped_count > CLIPPED_WARN_SHARE * tally.expected_count:
                 warned = True
                 share = 100.0 * tally.clipped_count / tally.expected_count
-                warn(f"{share:.0f}% of the expected gains fell outside [0, --beta {config.beta}] and were clipped "
-                     f"(--gain-unit {config.gain_unit}, pass '{noise}'); consider another --beta or --gain-unit")
+                warn(f"{share:.0f}% of the expected gains exceeded --beta {config.beta} and were clipped "
+                     f"(--gain-unit {config.gain_unit}, pass '{noise}'); consider a larger --beta or --gain-unit bits-per-voxel")
     except KeyboardInterrupt:
         steps_writer.close(), timing_writer.close()
         write_summary(False)

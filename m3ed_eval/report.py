@@ -19,7 +19,7 @@ LINE_END = "\n"
 
 SUMMARY_BASE_COLUMNS = (
     "dataset", "noise", "learner", "steps", "rays", "mae", "mae_view",
-    "reduction_pct", "regret", "clipped_pct", "skipped_scans", "complete",
+    "reduction_pct", "regret", "clipped_pct", "negative_pct", "skipped_scans", "complete",
 )
 TIMING_COLUMNS = ("noise", "kind", "step", "scan_index", "seconds", "scans_per_s")
 DISPLAY_NAMES = {"baseline": "Baseline", "apg": "Ours (apg)", "ogd": "OGD", "hindsight": "Hindsight (best fixed)"}

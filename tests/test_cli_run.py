@@ -13,7 +13,7 @@ from m3ed_eval.report import steps_columns
 
 FAST = ["--rays", "256", "--max-range", "30"]
 SUMMARY_HEAD = ["dataset", "noise", "learner", "steps", "rays", "mae", "mae_view", "reduction_pct", "regret",
-                "clipped_pct", "skipped_scans", "complete"]
+                "clipped_pct", "negative_pct", "skipped_scans", "complete"]
 
 
 def _main(args):

@@ -117,7 +117,7 @@ def _replay(data, cfg):
                     rs = rs / p.voxel_counts
                 r, rsc = np.clip(e, 0, cfg.beta), np.clip(rs, 0, cfg.beta)
                 row = dict(scan_index=sc.index, expected_sum=e.sum(), realized_sum=rsc.sum(), realized_raw_sum=rs.sum(),
-                           known_voxels=m.stats()["known"], clipped=int(np.sum((e < 0) | (e > cfg.beta))), n=len(e))
+                           known_voxels=m.stats()["known"], clipped=int(np.sum(e > cfg.beta)), negative=int(np.sum(e < 0)), n=len(e))
                 for name, lrn in learners.items():
                     est = lrn.predict(r, s)
                     row[f"estimate_sum_{name}"] = est.sum()
@@ -173,7 +173,9 @@ def test_rows_and_summary_match_a_plain_replay(small_sequence, tmp_path, horizon
         assert math.isclose(float(srows["hindsight"]["mae"]), l_star / n_rays, rel_tol=1e-7)
         assert srows["baseline"]["regret"] == "" and srows["ogd"]["regret"] == ""
         clipped = 100 * sum(e["clipped"] for e in ref_rows) / n_rays
+        negative = 100 * sum(e["negative"] for e in ref_rows) / n_rays
         assert all(math.isclose(float(r["clipped_pct"]), clipped) for r in srows.values())
+        assert all(math.isclose(float(r["negative_pct"]), negative) for r in srows.values())
         assert all(r["complete"] == "true" and r["steps"] == "7" and r["rays"] == str(n_rays) for r in srows.values())
         assert all(r["horizon"] == str(horizon) and r["gain_unit"] == unit for r in srows.values())
     assert len(rows) == 8
@@ -216,6 +218,31 @@ def test_interrupted_run_keeps_rows_and_marks_summary_incomplete(small_sequence,
     assert {r["noise"] for r in summary} == {"none"} and all(r["steps"] == "3" for r in summary)
     assert (out / "config.json").exists()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_a_pass_cut_inside_a_window_scores_hindsight_on_the_same_rays(small_sequence, tmp_path, monkeypatch):
+    # Cut during the second horizon-2 window, after its first scan was scored: the summary must be
+    # that of a complete run over the same three scans (apg's loss and l* over the same rays).
+    data, _ = small_sequence
+    cfg = dict(noise=("none",), rays=16, max_range=15.0, horizon=2)
+    run_evaluation(data, RunConfig(stop=3, **cfg), tmp_path / "ref", quiet=True, warn=lambda m: None)
+    original, calls = pipeline._Pass._integrate, {"n": 0}
+
+    def integrate(self, scan):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return original(self, scan)
+
+    monkeypatch.setattr(pipeline._Pass, "_integrate", integrate)
+    with pytest.raises(KeyboardInterrupt):
+        run_evaluation(data, RunConfig(**cfg), tmp_path / "cut", quiet=True, warn=lambda m: None)
+    ref = {r["learner"]: r for r in _read(tmp_path / "ref" / "summary.csv")}
+    cut = {r["learner"]: r for r in _read(tmp_path / "cut" / "summary.csv")}
+    assert all(r["complete"] == "false" for r in cut.values())
+    for learner in ("baseline", "apg", "hindsight"):
+        for column in ("steps", "rays", "mae", "mae_view", "regret"):
+            assert cut[learner][column] == ref[learner][column], (learner, column)
 
 
 def test_reader_error_mid_run_is_a_failed_run(small_sequence, tmp_path, monkeypatch):
