@@ -524,3 +524,14 @@ def test_parallel_gain_rays_equal_serial(monkeypatch):
     np.testing.assert_array_equal(a.realized_gain(m), b.realized_gain(m))
     for j in (0, 150, 151, 300):
         np.testing.assert_array_equal(a.voxel_indices(j), b.voxel_indices(j))
+
+
+def test_set_log_odds_clamps_like_octomaps_set_node_value():
+    m = OccupancyMap(resolution=0.5, max_range=5.0)
+    pts = np.array([[0.25, 0.25, 0.25], [1.25, 0.25, 0.25], [2.25, 0.25, 0.25]])
+    m.set_log_odds(pts, np.array([5.0, -9.0, 0.5]))
+    lo, hi = np.float32(lodds(0.12)), np.float32(lodds(0.97))
+    np.testing.assert_array_equal(m.log_odds(pts), np.array([hi, lo, np.float32(0.5)], dtype=np.float32))
+    # a hit on a voxel at the upper clamp stays there, as in OctoMap (no value above it can exist)
+    m.integrate(np.array([0.25, 0.25, 3.0]), pts[:1])
+    assert m.log_odds(pts[:1])[0] == hi

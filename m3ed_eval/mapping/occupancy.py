@@ -261,12 +261,14 @@ class OccupancyMap:
     def set_log_odds(self, points, log_odds):
         """Set the voxels holding points (M, 3) to known with the given float32 log-odds.
 
-        For prior maps and tests; values must be finite and are stored as given (no clamping).
+        For prior maps and tests; values must be finite and are clamped to the clamping range,
+        as OctoMap's setNodeValue does, so that later updates behave as OctoMap's would.
         """
         pts = _as_xyz("points", points)
         vals = np.ascontiguousarray(np.broadcast_to(np.asarray(log_odds, np.float32),
                                                     (pts.shape[0],)))
         ok = np.isfinite(pts).all(axis=1) & np.isfinite(vals)
+        vals = np.clip(vals, np.float32(self._lo), np.float32(self._hi)).astype(np.float32)
         ok &= (np.abs(np.floor(pts.astype(np.float64) * self.inv_resolution))
                < K.VOXEL_INDEX_LIMIT).all(axis=1)
         if not ok.all():
