@@ -20,5 +20,6 @@ def progress(iterable=None, *, total=None, desc=None, quiet=False, unit="scan"):
         maxinterval=10.0 if interactive else 60.0,
         dynamic_ncols=interactive,
         ncols=None if interactive else 100,
-        leave=interactive,
+        leave=True,
+        ascii=not interactive,  # plain characters in log files
     )
