@@ -8,6 +8,7 @@ import dataclasses
 import glob
 import json
 import math
+import os
 import sys
 import time
 import tomllib
@@ -312,7 +313,8 @@ def _process_pool(jobs, n_jobs, scheduler):
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
     context = multiprocessing.get_context(method)
     stop = context.Event()
-    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker, initargs=(stop,))
+    pool = ProcessPoolExecutor(max_workers=n_jobs, mp_context=context, initializer=_init_worker,
+                               initargs=(stop, max(1, (os.cpu_count() or 1) // n_jobs)))
 
     def results():
         try:
@@ -331,9 +333,14 @@ def _process_pool(jobs, n_jobs, scheduler):
 _STOP_EVENT = None  # in a pool worker: set by the batch process after Ctrl-C
 
 
-def _init_worker(stop_event) -> None:
+def _init_worker(stop_event, numba_threads: int) -> None:
     global _STOP_EVENT
     _STOP_EVENT = stop_event
+    # The map's kernels use every core; n workers share them instead of oversubscribing.
+    # Results do not depend on the thread count (the walk's ray groups are fixed).
+    import numba
+
+    numba.set_num_threads(max(1, min(numba_threads, numba.config.NUMBA_NUM_THREADS)))
 
 
 def _pool_job(job: Job) -> dict:
