@@ -206,6 +206,31 @@ def test_reading_streams_one_sweep_at_a_time(tmp_path, synth_sequence, monkeypat
     assert peak < 1.25 * peak_short and peak < total_bytes / 3, (peak_short, peak, total_bytes)
 
 
+@pytest.mark.parametrize("metadata_kind", ["bytes_scalar", "str_array1", "vlen_bytes"])
+def test_real_m3ed_extras_are_ignored_and_metadata_in_any_string_form_is_read(tmp_path, make_synth, metadata_kind):
+    data_path, pose_path = make_synth(tmp_path, scans=3, mode="512x10", beams=16)
+    reference = [s.points_world() for s in M3EDDataset(data_path)]
+    with h5py.File(data_path, "a") as f:
+        text = f["ouster/metadata"][()]
+        text = text.decode() if isinstance(text, bytes) else str(text if np.ndim(text) == 0 else text[0])
+        del f["ouster/metadata"]
+        if metadata_kind == "bytes_scalar":
+            f.create_dataset("ouster/metadata", data=np.bytes_(text.encode()))
+        elif metadata_kind == "str_array1":
+            f.create_dataset("ouster/metadata", data=[text], dtype=h5py.string_dtype("utf-8"))
+        else:
+            f.create_dataset("ouster/metadata", data=text.encode(), dtype=h5py.string_dtype("ascii"))
+        # what a real M3ED data file also holds, all of which the reader must ignore
+        f.create_dataset("ouster/imu/accel", data=np.zeros((30, 3)))
+        f.create_dataset("prophesee/left/xs", data=np.arange(1000, dtype=np.uint16), compression="lzf")
+        f.create_dataset("ovc/left/data", data=np.zeros((2, 8, 8), np.uint8), chunks=(1, 8, 8))
+        f.attrs["version"] = "1.2"
+    got = [s.points_world() for s in M3EDDataset(data_path, pose_path=pose_path)]
+    assert len(got) == len(reference)
+    for a, b in zip(got, reference):
+        np.testing.assert_array_equal(a, b)
+
+
 # ----------------------------------------------------------------------------- bad input via the CLI
 
 
