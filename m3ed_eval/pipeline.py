@@ -454,11 +454,19 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
                 run_pass.hindsight.close()  # keeps ℓ* and the view errors, deletes its spill file
             finished.append((run_pass, _skipped_total(pass_ds)))
             current[:] = [None, None]
+            if tally.steps == 0:  # every pass would see the same scans: stop before the others
+                raise _NothingEvaluated(_skip_reasons(pass_ds, tally))
             if not warned and tally.expected_count and tally.clipped_count > CLIPPED_WARN_SHARE * tally.expected_count:
                 warned = True
                 share = 100.0 * tally.clipped_count / tally.expected_count
                 warn(f"{share:.0f}% of the expected gains exceeded --beta {config.beta} and were clipped "
                      f"(--gain-unit {config.gain_unit}, pass '{noise}'); consider a larger --beta or --gain-unit bits-per-voxel")
+    except _NothingEvaluated as exc:
+        steps_writer.close(), timing_writer.close()
+        for name in ("steps.csv", "timing.csv", "config.json"):  # bad input: leave nothing behind
+            (out / name).unlink(missing_ok=True)
+        raise InputError(f"{data_path}: no scan could be evaluated ({exc}); check the pose file (--poses) "
+                         "and --start/--stop/--step") from None
     except KeyboardInterrupt:
         steps_writer.close(), timing_writer.close()
         write_summary(False)
@@ -471,6 +479,19 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
                         "(summary.csv complete=false)") from exc
     steps_writer.close(), timing_writer.close()
     return write_summary(True)
+
+
+class _NothingEvaluated(Exception):
+    """The first pass scored no scan; the message gives the reader's skip reasons."""
+
+
+def _skip_reasons(ds, tally) -> str:
+    reasons = dict(getattr(ds, "skipped", None) or {})
+    if tally.skipped_no_beams:
+        reasons["no_beam_directions"] = tally.skipped_no_beams
+    if not reasons:
+        return f"{len(ds)} scans selected"
+    return ", ".join(f"{count} {reason.replace('_', ' ')}" for reason, count in sorted(reasons.items()))
 
 
 def _skipped_total(ds) -> int:

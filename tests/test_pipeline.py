@@ -245,6 +245,25 @@ def test_a_pass_cut_inside_a_window_scores_hindsight_on_the_same_rays(small_sequ
             assert cut[learner][column] == ref[learner][column], (learner, column)
 
 
+def test_a_run_with_no_scan_to_evaluate_is_bad_input_and_leaves_nothing(small_sequence, tmp_path):
+    import h5py
+
+    from m3ed_eval.datasets.m3ed import write_pose_file
+
+    data, pose_path = small_sequence
+    with h5py.File(pose_path) as f:  # poses for the first 40 ms only: before the first sweep ends
+        ts, Ln_T_L0 = f["ts"][:5], f["Ln_T_L0"][:5]
+    write_pose_file(tmp_path / "short_pose_gt.h5", ts, Ln_T_L0)
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match=r"no scan could be evaluated \(7 outside pose table\)"):
+        run_evaluation(data, RunConfig(rays=16, max_range=15.0, poses=str(tmp_path / "short_pose_gt.h5")), out,
+                       quiet=True, warn=lambda m: None)
+    assert list(out.iterdir()) == []
+    with pytest.raises(InputError, match=r"0 scans selected"):
+        run_evaluation(data, RunConfig(rays=16, start=50), out, quiet=True, warn=lambda m: None)
+    assert list(out.iterdir()) == []
+
+
 def test_reader_error_mid_run_is_a_failed_run(small_sequence, tmp_path, monkeypatch):
     data, _ = small_sequence
     _failing_window(monkeypatch, InputError(f"{data}:/ouster/data[9]: truncated packet"), after=9)
