@@ -149,6 +149,8 @@ def run_options(func):
         click.option("--world-frame", default=None, help="Bags: the TF world frame."),
         click.option("--extrinsic", type=click.Path(path_type=str), default=None, help="Bags: sensor extrinsic file."),
         click.option("--metadata", type=click.Path(path_type=str), default=None, help="Bags: Ouster metadata JSON file."),
+        click.option("--export-map", is_flag=True, default=False,
+                     help="Write each pass's final map as OUT/map_<noise>.ply (occupied voxels, binary PLY)."),
     ]
     for option in reversed(options):
         func = option(func)
@@ -170,7 +172,11 @@ def run(ctx, data: str, out_dir: str | None, **options) -> None:
     click.echo(format_table(rows, cfg.noise, cfg.gain_unit, metric="mae"))
     click.echo("")
     click.echo(format_table(rows, cfg.noise, cfg.gain_unit, metric="mae_view"))
-    click.echo(f"\nwrote {rows.out_dir}/steps.csv, summary.csv, timing.csv, config.json")
+    first = rows[0]
+    skipped = f", {first['skipped_scans']} skipped (see summary.csv)" if first["skipped_scans"] else ""
+    click.echo(f"\n{first['steps']} scans evaluated per pass{skipped}")
+    maps = ", map_<noise>.ply" if cfg.export_map else ""
+    click.echo(f"wrote {rows.out_dir}/steps.csv, summary.csv, timing.csv, config.json{maps}")
 
 
 

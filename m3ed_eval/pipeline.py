@@ -91,6 +91,7 @@ class RunConfig:
     world_frame: str | None = None
     extrinsic: str | None = None
     metadata: str | None = None
+    export_map: bool = False
 
     def validated(self) -> "RunConfig":
         """A copy with names normalised; InputError naming the option for any bad value."""
@@ -449,6 +450,8 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
             tally = run_pass.tally
             timing_writer.write(dict(noise=noise, kind="pass", step=tally.steps, seconds=seconds,
                                      scans_per_s=tally.steps / seconds if seconds > 0 else None))
+            if config.export_map:
+                run_pass.map.export_ply(out / f"map_{noise}.ply")
             run_pass.map = None  # only the tallies are needed from here on; free the map's memory
             if run_pass.hindsight is not None:
                 run_pass.hindsight.close()  # keeps ℓ* and the view errors, deletes its spill file

@@ -153,3 +153,26 @@ def test_cut_short_runs_exit_130_or_1_and_mark_the_summary(synth_sequence, tmp_p
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert len(_read(tmp_path / "steps.csv")) == 2
     assert {r["complete"] for r in _read(tmp_path / "summary.csv")} == {"false"}
+
+
+def test_export_map_writes_occupied_voxels_on_the_scene_surfaces(make_synth, tmp_path):
+    import numpy as np
+
+    from m3ed_eval.datasets.synth import load_scene
+
+    data, _ = make_synth(tmp_path, scans=3, mode="512x10", beams=16, scene="flat")
+    out = tmp_path / "out"
+    assert _main(["-q", "run", str(data), "--noise", "none", "--rays", "16", "--max-range", "20",
+                  "--resolution", "0.25", "--export-map", "--out", str(out)]) == 0  # fmt: skip
+    blob = (out / "map_none.ply").read_bytes()
+    header, body = blob.split(b"end_header\n", 1)
+    lines = header.decode("ascii").splitlines()
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    n = int(next(line for line in lines if line.startswith("element vertex")).split()[2])
+    vertices = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("p", "<f4")])
+    assert n > 100 and len(vertices) == n
+    assert (vertices["p"] > 0.5).all()
+    centres = np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(np.float64)
+    # a hit voxel's centre is within half its diagonal of the surface point that made it
+    distance = np.abs(load_scene(data).distance_to_surface(centres))
+    assert distance.max() <= 0.25 * np.sqrt(3) / 2 + 1e-6

@@ -117,3 +117,15 @@ def test_table_has_a_row_per_learner_a_column_per_noise_and_the_reduction():
     view = format_table(rows, ["none", "impulse"], metric="mae_view").splitlines()
     assert view[2].split()[-2:] == ["5.0000", "8.0000"]
     assert view[4].split()[-2:] == ["20.0", "75.0"]
+
+
+def test_atomic_files_get_the_usual_permissions_not_mkstemps_0600(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o027)
+    try:
+        write_json_atomic(tmp_path / "c.json", {"a": 1})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(tmp_path / "c.json").st_mode) == 0o640
