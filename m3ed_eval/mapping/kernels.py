@@ -4,6 +4,7 @@ Everything here works on flat numpy arrays owned by `OccupancyMap`; no Python ob
 """
 import numpy as np
 from numba import njit, prange
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 BLOCK_SHIFT = 3                      # 8 x 8 x 8 voxels per block
 BLOCK_SIDE = 1 << BLOCK_SHIFT
@@ -25,7 +26,6 @@ KIND_OUT_OF_BOUNDS = 4
 # statuses returned by resumable kernels
 DONE = 0
 NEED_BLOCKS = 1
-NEED_TOUCHED = 2
 
 _HASH_MULT = np.int64(-7046029254386353131)   # 0x9E3779B97F4A7C15 as a signed 64-bit value
 
@@ -160,14 +160,39 @@ def walk_start(ox, oy, oz, ex, ey, ez, res, inv_res):
             np.float64(length))
 
 
+@njit(cache=True, inline='always')
+def _step(kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz):
+    """One step of the walk: advance the axis of the smallest tMax (ties go to the later
+    axis, as OctoMap's comparisons do); returns that axis and the new keys and tMax."""
+    if tmx < tmy:
+        dim = 0 if tmx < tmz else 2
+    else:
+        dim = 1 if tmy < tmz else 2
+    if dim == 0:
+        kx += sx
+        tmx += tdx
+    elif dim == 1:
+        ky += sy
+        tmy += tdy
+    else:
+        kz += sz
+        tmz += tdz
+    return dim, kx, ky, kz, tmx, tmy, tmz
+
+
+@njit(cache=True, inline='always')
+def _walk_ends(kx, ky, kz, kex, key_, kez, tmx, tmy, tmz, length):
+    """OctoMap's stopping rule after a step: the end key, or the smallest tMax past the
+    ray length."""
+    return (kx == kex and ky == key_ and kz == kez) or min(tmx, min(tmy, tmz)) > length
+
+
 @njit(cache=True)
 def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
     """OctoMap's computeRayKeys: the free voxels from origin to end, end voxel excluded.
 
     Inputs are float32; out is (n_max, 3) int64. Returns how many keys were written (0 when
-    origin and end share a voxel, exactly as OctoMap). Each step advances the axis of the
-    smallest tMax (ties go to the later axis, as OctoMap's comparisons do); the walk stops at
-    the end key or once the smallest tMax passes the ray length.
+    origin and end share a voxel, exactly as OctoMap); steps as _step, stops as _walk_ends.
     """
     (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
      length) = walk_start(ox, oy, oz, ex, ey, ez, res, inv_res)
@@ -179,22 +204,9 @@ def ray_keys(ox, oy, oz, ex, ey, ez, res, inv_res, out):
     out[0, 2] = kz
     n = 1
     while n < n_max:
-        if tmx < tmy:
-            dim = 0 if tmx < tmz else 2
-        else:
-            dim = 1 if tmy < tmz else 2
-        if dim == 0:
-            kx += sx
-            tmx += tdx
-        elif dim == 1:
-            ky += sy
-            tmy += tdy
-        else:
-            kz += sz
-            tmz += tdz
-        if kx == kex and ky == key_ and kz == kez:
-            break
-        if min(tmx, min(tmy, tmz)) > length:
+        dim, kx, ky, kz, tmx, tmy, tmz = _step(kx, ky, kz, sx, sy, sz, tmx, tmy, tmz,
+                                               tdx, tdy, tdz)
+        if _walk_ends(kx, ky, kz, kex, key_, kez, tmx, tmy, tmz, length):
             break
         out[n, 0] = kx
         out[n, 1] = ky
@@ -278,7 +290,7 @@ def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kin
 
 
 @njit(cache=True)
-def _clear_block_bits(slot, block_stamp, scan_bits, scan_id):
+def _start_block(slot, block_stamp, scan_bits, scan_id):
     """Start this scan's 512-bit 'already touched' set of a block, once per block and scan."""
     block_stamp[slot] = scan_id
     for w in range(scan_bits.shape[1]):
@@ -287,14 +299,14 @@ def _clear_block_bits(slot, block_stamp, scan_bits, scan_id):
 
 @njit(cache=True)
 def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, counters,
-              block_stamp, scan_bits, scan_id, touched, start):
-    """Mark the end voxel of every KIND_HIT ray and append it to `touched` (slot*512+local).
+              block_stamp, scan_bits, hit_stamp, hit_bits, scan_id, start):
+    """Mark the end voxel of every KIND_HIT ray in the scan's touched and hit sets.
 
     Per block, a scan stamp and a 512-bit set (one cache line) say which voxels this scan
-    already holds, so that test stays in cache. Resumable: returns (status, ray index to
-    resume at) when the block pool or `touched` is full. counters[1] = entries in touched.
+    already holds (block_stamp / scan_bits), and a second stamped set which of them are hits
+    (hit_stamp / hit_bits). Resumable: returns (status, ray index to resume at) when the
+    block pool is full.
     """
-    nt = counters[1]
     for i in range(start, kinds.shape[0]):
         if kinds[i] != KIND_HIT:
             continue
@@ -303,21 +315,15 @@ def mark_hits(ends, kinds, inv_res, table_keys, table_vals, block_keys, counters
         kz = voxel_key(ends[i, 2], inv_res)
         slot = obtain_block(table_keys, table_vals, block_keys, counters, pack_block(kx, ky, kz))
         if slot < 0:
-            counters[1] = nt
             return NEED_BLOCKS, i
         if block_stamp[slot] != scan_id:
-            _clear_block_bits(slot, block_stamp, scan_bits, scan_id)
+            _start_block(slot, block_stamp, scan_bits, scan_id)
+        if hit_stamp[slot] != scan_id:
+            _start_block(slot, hit_stamp, hit_bits, scan_id)
         loc = local_index(kx, ky, kz)
         bit = np.int64(1) << (loc & 63)
-        if scan_bits[slot, loc >> 6] & bit:
-            continue
-        if nt >= touched.shape[0]:
-            counters[1] = nt
-            return NEED_TOUCHED, i
         scan_bits[slot, loc >> 6] |= bit
-        touched[nt] = slot * BLOCK_VOXELS + loc
-        nt += 1
-    counters[1] = nt
+        hit_bits[slot, loc >> 6] |= bit
     return DONE, kinds.shape[0]
 
 
@@ -343,27 +349,18 @@ def _save_walk(defer_ray, defer_int, defer_float, n, i, kx, ky, kz, steps, tmx, 
 @njit(cache=True)
 def walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_jobs, from_saved,
               saved_int, saved_float, table_keys, table_vals, block_keys, counters,
-              allocate, occ_stamp, occ_bits, own_stamp, own_bits, scan_id, touched, nt,
-              defer_ray, defer_int, defer_float, n_defer):
-    """Walk HIT / FREE rays (as ray_keys) and append their new free voxels to `touched`.
+              block_stamp, scan_bits, scan_id):
+    """Walk HIT / FREE rays (as ray_keys) and add their voxels to the scan's touched set.
 
     Jobs are the rays ray_ids[:n_jobs] from their start, or (from_saved) from their saved
-    walk state saved_int / saved_float[:n_jobs]. A voxel is new unless the scan's occupied
-    set (occ_stamp / occ_bits, per block a scan stamp and 512 bits) or this walker's own set
-    (own_*) holds it; new voxels join the own set. Serial use passes the same arrays for
-    both; parallel walkers each own theirs and leave the shared table untouched.
-    With allocate, missing blocks are created and (status, job to redo, nt, n_defer) comes
-    back when the pool or `touched` is full (redoing a ray only revisits its own voxels).
-    Without, a ray that meets a missing block or a full `touched` is saved to defer_* and
-    the walk goes on with the next ray. The walk is written out here, not per voxel through
-    ray_keys, because a call per voxel costs more than the walk.
+    walk state saved_int / saved_float[:n_jobs]. Missing blocks are created; (status, job to
+    redo) comes back when the pool is full (redoing a ray only revisits its own voxels).
+    The walk is written out here, not per voxel through ray_keys, because a call per voxel
+    costs more than the walk.
     """
     cur_key = np.int64(EMPTY)
     cur_slot = np.int64(-1)
     mask = table_keys.shape[0] - 1
-    words = BLOCK_VOXELS // 64
-    base = np.int64(0)
-    occ_live = False
     for job in range(n_jobs):
         i = ray_ids[job]
         if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
@@ -392,102 +389,156 @@ def walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_jobs, fr
                             slot = table_vals[hs]
                             break
                         hs = (hs + 1) & mask
-                    if slot < 0 and allocate:   # a new block (rare): the slow path
+                    if slot < 0:   # a new block (rare): the slow path
                         slot = obtain_block(table_keys, table_vals, block_keys, counters, bkey)
                         if slot < 0:
-                            return NEED_BLOCKS, job, nt, n_defer
-                    if slot < 0:
-                        n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
-                                             kx, ky, kz, steps, tmx, tmy, tmz)
-                        break
+                            return NEED_BLOCKS, job
                     cur_key = bkey
                     cur_slot = slot
-                    base = cur_slot * words
-                    if own_stamp[cur_slot] != scan_id:
-                        own_stamp[cur_slot] = scan_id
-                        for w in range(words):
-                            own_bits[base + w] = 0
-                    occ_live = occ_stamp[cur_slot] == scan_id
+                    if block_stamp[cur_slot] != scan_id:
+                        _start_block(cur_slot, block_stamp, scan_bits, scan_id)
             loc = local_index(kx, ky, kz)
-            w = base + (loc >> 6)
-            bit = np.int64(1) << (loc & 63)
-            if not ((occ_live and (occ_bits[w] & bit)) or (own_bits[w] & bit)):
-                if nt >= touched.shape[0]:
-                    if allocate:
-                        return NEED_TOUCHED, job, nt, n_defer
-                    n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
-                                         kx, ky, kz, steps, tmx, tmy, tmz)
-                    break
-                own_bits[w] |= bit
-                touched[nt] = cur_slot * BLOCK_VOXELS + loc
-                nt += 1
+            scan_bits[cur_slot, loc >> 6] |= np.int64(1) << (loc & 63)
             steps += 1
             if steps > max_steps:
                 break
-            if tmx < tmy:
-                dim = 0 if tmx < tmz else 2
-            else:
-                dim = 1 if tmy < tmz else 2
+            dim, kx, ky, kz, tmx, tmy, tmz = _step(kx, ky, kz, sx, sy, sz, tmx, tmy, tmz,
+                                                   tdx, tdy, tdz)
             if dim == 0:
-                kx += sx
-                tmx += tdx
                 new_block = (kx & BLOCK_MASK) == (0 if sx > 0 else BLOCK_MASK)
             elif dim == 1:
-                ky += sy
-                tmy += tdy
                 new_block = (ky & BLOCK_MASK) == (0 if sy > 0 else BLOCK_MASK)
             else:
-                kz += sz
-                tmz += tdz
                 new_block = (kz & BLOCK_MASK) == (0 if sz > 0 else BLOCK_MASK)
-            if kx == kex and ky == key_ and kz == kez:
+            if _walk_ends(kx, ky, kz, kex, key_, kez, tmx, tmy, tmz, length):
                 break
-            if min(tmx, min(tmy, tmz)) > length:
+    return DONE, n_jobs
+
+
+@njit(cache=True)
+def walk_box(origins, ends, kinds, inv_res, box):
+    """box (3, 4) int64 gets, per axis, the smallest and largest voxel key of the walked rays'
+    origins and ends (columns 0, 1) and of their origins alone (columns 2, 3)."""
+    for a in range(3):
+        box[a, 0] = box[a, 2] = VOXEL_INDEX_LIMIT
+        box[a, 1] = box[a, 3] = -VOXEL_INDEX_LIMIT
+    for i in range(kinds.shape[0]):
+        if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
+            continue
+        for a in range(3):
+            ko = voxel_key(origins[i, a], inv_res)
+            ke = voxel_key(ends[i, a], inv_res)
+            box[a, 0] = min(box[a, 0], min(ko, ke))
+            box[a, 1] = max(box[a, 1], max(ko, ke))
+            box[a, 2] = min(box[a, 2], ko)
+            box[a, 3] = max(box[a, 3], ko)
+
+
+GRID_WORDS = BLOCK_VOXELS // 64
+
+
+@njit(cache=True)
+def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_jobs,
+                   table_keys, table_vals, block_stamp, scan_bits, grid_lo, grid_n, grid_meta,
+                   grid_bits, grid_cells, scan_id, defer_ray, defer_int, defer_float):
+    """walk_rays for one thread: no allocation, its touched set in a dense grid of blocks.
+
+    The grid covers blocks grid_lo + [0, grid_n) per axis; cell g = (z * ny + y) * nx + x
+    holds grid_meta[g] = scan_id << 32 | (slot + 1) (slot -1: no such block) once this scan
+    visited it, and its 512-bit set grid_bits[8g : 8g + 8], started from the block's shared
+    set (the scan's hits). So each step costs a few integer operations and two loads,
+    without the block-change test and hash lookup of walk_rays, whose branch mispredicts.
+    A ray that meets a missing block or leaves the grid is saved to defer_* (to be finished
+    by walk_rays); the shared table and sets are only read. grid_cells lists the visited
+    cells (for merge_grids). Returns (cells visited, rays deferred).
+    """
+    bx0, by0, bz0 = grid_lo[0], grid_lo[1], grid_lo[2]
+    nbx, nby, nbz = grid_n[0], grid_n[1], grid_n[2]
+    stamp_hi = np.int64(scan_id) << 32
+    n_cells = 0
+    n_defer = 0
+    for job in range(n_jobs):
+        i = ray_ids[job]
+        if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
+            continue
+        (same, kx, ky, kz, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, kex, key_, kez,
+         length) = walk_start(origins[i, 0], origins[i, 1], origins[i, 2],
+                              ends[i, 0], ends[i, 1], ends[i, 2], res, inv_res)
+        if same:
+            continue
+        steps = 0
+        while True:
+            gx = (kx >> BLOCK_SHIFT) - bx0
+            gy = (ky >> BLOCK_SHIFT) - by0
+            gz = (kz >> BLOCK_SHIFT) - bz0
+            if gx < 0 or gx >= nbx or gy < 0 or gy >= nby or gz < 0 or gz >= nbz:
+                n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                     kx, ky, kz, steps, tmx, tmy, tmz)
                 break
-    return DONE, n_jobs, nt, n_defer
+            g = (gz * nby + gy) * nbx + gx
+            meta = grid_meta[g]
+            if (meta >> 32) != scan_id:   # first visit of this cell in this scan (rare)
+                if n_cells >= grid_cells.shape[0]:   # only if the grid outgrew the list
+                    n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                         kx, ky, kz, steps, tmx, tmy, tmz)
+                    break
+                slot = find_block(table_keys, table_vals, pack_block(kx, ky, kz))
+                shared = slot >= 0 and block_stamp[slot] == scan_id
+                for w in range(GRID_WORDS):
+                    grid_bits[g * GRID_WORDS + w] = scan_bits[slot, w] if shared else 0
+                meta = stamp_hi | (slot + 1)
+                grid_meta[g] = meta
+                grid_cells[n_cells] = g
+                n_cells += 1
+            if (meta & 0xFFFFFFFF) == 0:
+                n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                     kx, ky, kz, steps, tmx, tmy, tmz)
+                break
+            loc = local_index(kx, ky, kz)
+            grid_bits[g * GRID_WORDS + (loc >> 6)] |= np.int64(1) << (loc & 63)
+            steps += 1
+            if steps > max_steps:
+                break
+            dim, kx, ky, kz, tmx, tmy, tmz = _step(kx, ky, kz, sx, sy, sz, tmx, tmy, tmz,
+                                                   tdx, tdy, tdz)
+            if _walk_ends(kx, ky, kz, kex, key_, kez, tmx, tmy, tmz, length):
+                break
+    return n_cells, n_defer
 
 
 @njit(cache=True, parallel=True)
-def walk_rays_parallel(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_rays,
-                       table_keys, table_vals, block_keys, counters, occ_stamp, occ_bits,
-                       own_stamp, own_bits, scan_id, touched, n_touched, defer_ray, defer_int,
-                       defer_float, n_defer):
-    """walk_rays without allocation on fixed groups of rays (ray_ids[c, :n_rays[c]]) in
-    parallel, one group per thread.
+def walk_rays_grid_parallel(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_rays,
+                            table_keys, table_vals, block_stamp, scan_bits, grid_lo, grid_n,
+                            grid_meta, grid_bits, grid_cells, scan_id, n_cells, defer_ray,
+                            defer_int, defer_float, n_defer):
+    """walk_rays_grid on fixed groups of rays (ray_ids[c, :n_rays[c]]) in parallel, one
+    group per thread with its own grid row (grid_* [c]) and defer_* row.
 
-    Row c of own_* / touched / defer_* belongs to group c; n_touched / n_defer get the counts.
-    Groups are fixed by the caller, so results never depend on the number of threads.
+    n_cells / n_defer get the counts. Groups are fixed by the caller, so results never
+    depend on the number of threads.
     """
     for c in prange(ray_ids.shape[0]):
-        _, _, nt, nd = walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids[c],
-                                 n_rays[c], False, defer_int[c], defer_float[c], table_keys,
-                                 table_vals, block_keys, counters, False, occ_stamp, occ_bits,
-                                 own_stamp[c], own_bits[c], scan_id, touched[c], 0,
-                                 defer_ray[c], defer_int[c], defer_float[c], 0)
-        n_touched[c] = nt
+        nc, nd = walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids[c],
+                                n_rays[c], table_keys, table_vals, block_stamp, scan_bits,
+                                grid_lo, grid_n, grid_meta[c], grid_bits[c], grid_cells[c],
+                                scan_id, defer_ray[c], defer_int[c], defer_float[c])
+        n_cells[c] = nc
         n_defer[c] = nd
 
 
 @njit(cache=True)
-def merge_touched(chunk_touched, n_chunk, block_stamp, scan_bits, scan_id, touched, nt):
-    """Append the chunks' voxels to `touched` in chunk order, once each (shared set)."""
-    words = BLOCK_VOXELS // 64
-    for c in range(chunk_touched.shape[0]):
-        for t in range(n_chunk[c]):
-            f = chunk_touched[c, t]
-            slot = f // BLOCK_VOXELS
-            loc = f - slot * BLOCK_VOXELS
+def merge_grids(grid_meta, grid_bits, grid_cells, n_cells, block_stamp, scan_bits, scan_id):
+    """OR the threads' grid sets into the blocks' shared sets (the union, in any order)."""
+    for c in range(grid_cells.shape[0]):
+        for t in range(n_cells[c]):
+            g = grid_cells[c, t]
+            slot = (grid_meta[c, g] & 0xFFFFFFFF) - 1
+            if slot < 0:
+                continue
             if block_stamp[slot] != scan_id:
-                block_stamp[slot] = scan_id
-                for w in range(words):
-                    scan_bits[slot * words + w] = 0
-            w = slot * words + (loc >> 6)
-            bit = np.int64(1) << (loc & 63)
-            if not (scan_bits[w] & bit):
-                scan_bits[w] |= bit
-                touched[nt] = f
-                nt += 1
-    return nt
+                _start_block(slot, block_stamp, scan_bits, scan_id)
+            for w in range(GRID_WORDS):
+                scan_bits[slot, w] |= grid_bits[c, g * GRID_WORDS + w]
 
 
 @njit(cache=True)
@@ -545,54 +596,76 @@ def updated(log_odds, delta, lo, hi):
 
 
 @njit(cache=True)
-def apply_updates(touched, first, last, n_occupied, log_odds, known, hit, miss, lo, hi, totals,
-                  cache_l, cache_h):
-    """Apply hit to touched[:n_occupied] and miss to the rest, entries first .. last-1.
+def stamped_blocks(block_stamp, n_blocks, scan_id, out):
+    """Slots of the blocks this scan touched, in slot order, into out; returns the count."""
+    n = 0
+    for s in range(n_blocks):
+        if block_stamp[s] == scan_id:
+            out[n] = s
+            n += 1
+    return n
 
-    totals (int64) gets the changes of [known, occupied, entropy of known voxels in units
-    of 2^-32 bit] (integers add up the same in any order: totals never depend on threads).
-    log_odds / known are (blocks, 512); hit, miss, lo, hi float32.
+
+@njit(cache=True)
+def apply_updates(blocks, first, last, scan_bits, hit_stamp, hit_bits, scan_id, log_odds,
+                  known, hit, miss, lo, hi, totals, cache_l, cache_h):
+    """Update every voxel of the scan's touched sets of blocks[first:last]: hit where the
+    hit set has it, miss elsewhere.
+
+    Block by block, in voxel order, so log_odds / known ((blocks, 512)) are read nearly in
+    order. scan_bits / hit_bits are the sets as uint64. totals (int64) gets the changes of
+    [known, occupied, entropy of known voxels in units of 2^-32 bit] and the counts
+    [voxels updated, voxels hit] (integers add up the same in any order: totals never
+    depend on threads); hit, miss, lo, hi float32.
     """
-    for t in range(first, last):
-        f = touched[t]
-        slot = f // BLOCK_VOXELS
-        loc = f - slot * BLOCK_VOXELS
-        before = log_odds[slot, loc]
-        if known[slot, loc]:
-            m = memo_index(before)
-            if cache_l[m] != before:
-                cache_l[m] = before
-                cache_h[m] = entropy_bits(probability_of(before))
-            totals[2] -= entropy_fixed(cache_h[m])
-            if before > 0:
-                totals[1] -= 1
-        else:
-            totals[0] += 1
-            known[slot, loc] = 1
-        after = updated(before, hit if t < n_occupied else miss, lo, hi)
-        log_odds[slot, loc] = after
-        m = memo_index(after)
-        if cache_l[m] != after:
-            cache_l[m] = after
-            cache_h[m] = entropy_bits(probability_of(after))
-        totals[2] += entropy_fixed(cache_h[m])
-        if after > 0:
-            totals[1] += 1
+    one = np.uint64(1)
+    for b in range(first, last):
+        slot = blocks[b]
+        hits_live = hit_stamp[slot] == scan_id
+        for wi in range(GRID_WORDS):
+            bits = scan_bits[slot, wi]
+            hbits = hit_bits[slot, wi] if hits_live else np.uint64(0)
+            while bits != 0:
+                tz = np.int64(trailing_zeros(bits))
+                bits &= bits - one
+                loc = wi * 64 + tz
+                is_hit = (hbits >> np.uint64(tz)) & one
+                before = log_odds[slot, loc]
+                if known[slot, loc]:
+                    m = memo_index(before)
+                    if cache_l[m] != before:
+                        cache_l[m] = before
+                        cache_h[m] = entropy_bits(probability_of(before))
+                    totals[2] -= entropy_fixed(cache_h[m])
+                    if before > 0:
+                        totals[1] -= 1
+                else:
+                    totals[0] += 1
+                    known[slot, loc] = 1
+                after = updated(before, hit if is_hit else miss, lo, hi)
+                log_odds[slot, loc] = after
+                m = memo_index(after)
+                if cache_l[m] != after:
+                    cache_l[m] = after
+                    cache_h[m] = entropy_bits(probability_of(after))
+                totals[2] += entropy_fixed(cache_h[m])
+                if after > 0:
+                    totals[1] += 1
+                totals[3] += 1
+                totals[4] += np.int64(is_hit)
 
 
 @njit(cache=True, parallel=True)
-def apply_updates_parallel(touched, n_touched, n_occupied, log_odds, known, hit, miss, lo, hi,
-                           chunk_totals, cache_l, cache_h):
-    """apply_updates on fixed chunks (one row of chunk_totals / cache_* each) in parallel.
-
-    Each voxel appears once in touched, so the chunks write disjoint voxels.
-    """
+def apply_updates_parallel(blocks, n_blocks, scan_bits, hit_stamp, hit_bits, scan_id, log_odds,
+                           known, hit, miss, lo, hi, chunk_totals, cache_l, cache_h):
+    """apply_updates on fixed chunks of the blocks (one row of chunk_totals / cache_* each)
+    in parallel; the chunks hold disjoint voxels."""
     n_chunks = chunk_totals.shape[0]
     for c in prange(n_chunks):
         chunk_totals[c, :] = 0
-        apply_updates(touched, n_touched * c // n_chunks, n_touched * (c + 1) // n_chunks,
-                      n_occupied, log_odds, known, hit, miss, lo, hi, chunk_totals[c],
-                      cache_l[c], cache_h[c])
+        apply_updates(blocks, n_blocks * c // n_chunks, n_blocks * (c + 1) // n_chunks,
+                      scan_bits, hit_stamp, hit_bits, scan_id, log_odds, known, hit, miss, lo,
+                      hi, chunk_totals[c], cache_l[c], cache_h[c])
 
 
 @njit(cache=True)

@@ -17,6 +17,9 @@ from m3ed_eval.mapping import kernels as K
 PARALLEL_CHUNKS = 2        # fixed, so that results never depend on the thread count
 PARALLEL_MIN_RAYS = 4096   # below this one serial walk is faster than starting threads
 PARALLEL_MIN_GAIN_RAYS = 256
+# cells (8^3 blocks) of a thread's dense walk grid, 80 bytes each: at most 40 MiB per thread
+GRID_MAX_CELLS = 1 << 19
+GRID_PAD_BLOCKS = 1        # walks may end a voxel past their end key (float rounding)
 
 
 def logodds(p: float) -> np.float32:
@@ -139,15 +142,21 @@ class OccupancyMap:
         self._known = np.zeros((n, K.BLOCK_VOXELS), dtype=np.uint8)
         self._block_stamp = np.zeros(n, dtype=np.int64)
         self._scan_bits = np.zeros((n, K.BLOCK_VOXELS // 64), dtype=np.int64)
+        self._hit_stamp = np.zeros(n, dtype=np.int64)
+        self._hit_bits = np.zeros((n, K.BLOCK_VOXELS // 64), dtype=np.int64)
+        self._scan_blocks = np.zeros(n, dtype=np.int64)
         self._entropy_cache = K.new_entropy_cache(PARALLEL_CHUNKS)
-        self._chunk_totals = np.zeros((PARALLEL_CHUNKS, 3), dtype=np.int64)
-        self._chunk_stamp = np.zeros((0, 0), dtype=np.int64)   # parallel walkers' own sets
-        self._chunk_bits = np.zeros((0, 0), dtype=np.int64)
-        self._chunk_touched = np.empty((PARALLEL_CHUNKS, 1 << 19), dtype=np.int64)
-        self._chunk_touched_next = 1 << 19
+        # [known, occupied, entropy units, voxels updated, voxels hit] per chunk
+        self._chunk_totals = np.zeros((PARALLEL_CHUNKS, 5), dtype=np.int64)
+        # parallel walkers' dense grids: per thread and cell a stamp + block slot, the list of
+        # cells visited in the scan and (_chunk_touched) the cells' 512-bit touched sets; a
+        # scan that wants a bigger grid walks a cut one and the grid grows for the next scan
+        self._grid_meta = np.zeros((PARALLEL_CHUNKS, 0), dtype=np.int64)
+        self._grid_visited = np.zeros((PARALLEL_CHUNKS, 0), dtype=np.int64)
+        self._chunk_touched = np.zeros((PARALLEL_CHUNKS, 0), dtype=np.int64)
+        self._chunk_touched_next = K.GRID_WORDS << 17
         self.last_deferred_rays = 0
-        self._touched = np.empty(1 << 18, dtype=np.int64)
-        self._counters = np.zeros(2, dtype=np.int64)   # [blocks in use, touched entries]
+        self._counters = np.zeros(1, dtype=np.int64)   # [blocks in use]
         # [known, occupied, entropy of known voxels in 2^-32 bit]: integers, so the totals
         # are the same whatever order (serial or threads) the voxels were updated in
         self._totals = np.zeros(3, dtype=np.int64)
@@ -175,17 +184,12 @@ class OccupancyMap:
         self._known = grown(self._known, 0)
         self._block_stamp = grown(self._block_stamp, 0)
         self._scan_bits = grown(self._scan_bits, 0)
+        self._hit_stamp = grown(self._hit_stamp, 0)
+        self._hit_bits = grown(self._hit_bits, 0)
+        self._scan_blocks = grown(self._scan_blocks, 0)
         self._table_keys = np.full(2 * n_new, K.EMPTY, dtype=np.int64)
         self._table_vals = np.full(2 * n_new, -1, dtype=np.int32)
         K.rehash(self._block_keys, used, self._table_keys, self._table_vals)
-
-    def _grow(self, status):
-        if status == K.NEED_BLOCKS:
-            self._grow_blocks()
-        elif status == K.NEED_TOUCHED:
-            t = np.empty(2 * self._touched.shape[0], dtype=np.int64)
-            t[: self._touched.shape[0]] = self._touched
-            self._touched = t
 
     # ---- integration ---------------------------------------------------------------------
     def integrate(self, origins, points, no_return_dirs=None, no_return_origins=None):
@@ -219,30 +223,32 @@ class OccupancyMap:
                                   self.inv_resolution, kinds, ends, side)
         self._scan_id += 1
         sid = self._scan_id
-        self._counters[1] = 0
         start = 0
         while True:
             status, start = K.mark_hits(ends, kinds, self.inv_resolution, self._table_keys,
                                         self._table_vals, self._block_keys, self._counters,
-                                        self._block_stamp, self._scan_bits, sid,
-                                        self._touched, start)
+                                        self._block_stamp, self._scan_bits, self._hit_stamp,
+                                        self._hit_bits, sid, start)
             if status == K.DONE:
                 break
-            self._grow(status)
-        n_occupied = int(self._counters[1])
+            self._grow_blocks()
         self._walk_free(org, ends, kinds, side, longest + 8, sid)
-        n_touched = int(self._counters[1])
-        args = (self._log_odds, self._known, self._hit, self._miss, self._lo, self._hi)
-        if n_touched >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
-            K.apply_updates_parallel(self._touched, n_touched, n_occupied, *args,
-                                     self._chunk_totals, *self._entropy_cache)
-            self._totals += self._chunk_totals.sum(axis=0)
+        # every voxel of the scan is in its block's touched set now (hits in the hit set)
+        n_blocks = K.stamped_blocks(self._block_stamp, self.n_blocks, sid, self._scan_blocks)
+        args = (self._scan_blocks, self._scan_bits.view(np.uint64), self._hit_stamp,
+                self._hit_bits.view(np.uint64), sid, self._log_odds, self._known, self._hit,
+                self._miss, self._lo, self._hi)
+        if n >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
+            K.apply_updates_parallel(args[0], n_blocks, *args[1:], self._chunk_totals,
+                                     *self._entropy_cache)
+            totals = self._chunk_totals.sum(axis=0)
         else:
             self._chunk_totals[0] = 0
-            K.apply_updates(self._touched, 0, n_touched, n_occupied, *args,
-                            self._chunk_totals[0], self._entropy_cache[0][0],
-                            self._entropy_cache[1][0])
-            self._totals += self._chunk_totals[0]
+            K.apply_updates(args[0], 0, n_blocks, *args[1:], self._chunk_totals[0],
+                            self._entropy_cache[0][0], self._entropy_cache[1][0])
+            totals = self._chunk_totals[0]
+        self._totals += totals[:3]
+        n_touched, n_occupied = int(totals[3]), int(totals[4])
         self.scans_integrated += 1
         kr, kn = kinds[:n_ret], kinds[n_ret:]
         counts = np.bincount(kr, minlength=5)
@@ -283,73 +289,95 @@ class OccupancyMap:
                 self._grow_blocks()
 
     def _walk_free(self, org, ends, kinds, side, max_steps, sid):
-        """Append every new free voxel of the scan to self._touched (counters[1] entries).
+        """Add the free voxels of every walked ray to its block's touched set (scan_bits).
 
         Large scans are walked by PARALLEL_CHUNKS threads, one half-plane of ray directions
-        each (little overlap), without creating blocks; the rays that met a missing block
-        (the map's frontier) or a full buffer are saved and finished serially, creating
-        blocks. The union of the walks, and so the map, is the same as one serial walk.
+        each (little overlap), each in a dense grid over the scan's blocks, without creating
+        blocks; their sets are then OR-ed into the blocks' sets. The rays that met a missing
+        block (the map's frontier) or left the grid are saved and finished serially, creating
+        blocks. The union of the walks, and so the map, is the same as one serial walk, and
+        blocks are created in the same order.
         """
-        n = kinds.shape[0]
         no_int = np.zeros((1, K.DEFER_INTS), dtype=np.int64)
         no_float = np.zeros((1, K.DEFER_FLOATS), dtype=np.float64)
-        no_rays = np.zeros(1, dtype=np.int64)
-        groups = [np.flatnonzero(side == g) for g in range(PARALLEL_CHUNKS)]
-        if n >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
-            c = PARALLEL_CHUNKS
-            longest_group = max(len(g) for g in groups) + 1
-            ray_ids = np.zeros((c, longest_group), dtype=np.int64)
-            n_rays = np.array([len(g) for g in groups], dtype=np.int64)
-            for k, g in enumerate(groups):
-                ray_ids[k, :len(g)] = g
-            pool = self._block_keys.shape[0]
-            if self._chunk_stamp.shape != (c, pool):
-                self._chunk_stamp = np.zeros((c, pool), dtype=np.int64)
-                self._chunk_bits = np.zeros((c, pool * K.BLOCK_VOXELS // 64), dtype=np.int64)
-            n_chunk = np.zeros(c, dtype=np.int64)
-            n_defer = np.zeros(c, dtype=np.int64)
-            d_ray = np.empty((c, longest_group), dtype=np.int64)
-            d_int = np.empty((c, longest_group, K.DEFER_INTS), dtype=np.int64)
-            d_float = np.empty((c, longest_group, K.DEFER_FLOATS), dtype=np.float64)
-            K.walk_rays_parallel(org, ends, kinds, self.resolution, self.inv_resolution,
-                                 max_steps, ray_ids, n_rays, self._table_keys,
-                                 self._table_vals, self._block_keys, self._counters,
-                                 self._block_stamp, self._scan_bits.reshape(-1),
-                                 self._chunk_stamp, self._chunk_bits, sid, self._chunk_touched,
-                                 n_chunk, d_ray, d_int, d_float, n_defer)
-            if n_chunk.max() == self._chunk_touched.shape[1]:   # next scan: a bigger buffer
-                self._chunk_touched_next = 2 * self._chunk_touched.shape[1]
-            while self._touched.shape[0] < self._counters[1] + n_chunk.sum():
-                self._grow(K.NEED_TOUCHED)
-            self._counters[1] = K.merge_touched(self._chunk_touched, n_chunk, self._block_stamp,
-                                                self._scan_bits.reshape(-1), sid, self._touched,
-                                                int(self._counters[1]))
-            jobs = (np.concatenate([d_ray[k, :n_defer[k]] for k in range(c)]),
-                    np.concatenate([d_int[k, :n_defer[k]] for k in range(c)]),
-                    np.concatenate([d_float[k, :n_defer[k]] for k in range(c)]))
+        if kinds.shape[0] >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
+            jobs = self._walk_parallel(org, ends, kinds, side, max_steps, sid)
             from_saved = True
-            self.last_deferred_rays = len(jobs[0])
-            if self._chunk_touched.shape[1] < self._chunk_touched_next:
-                self._chunk_touched = np.empty((c, self._chunk_touched_next), dtype=np.int64)
         else:
             jobs = (np.flatnonzero(side >= 0), no_int, no_float)
             from_saved = False
         n_jobs = len(jobs[0])
         done = 0
         while done < n_jobs:
-            ids = jobs[0][done:]
             saved = (jobs[1][done:], jobs[2][done:]) if from_saved else (no_int, no_float)
-            bits = self._scan_bits.reshape(-1)
-            status, job, nt, _ = K.walk_rays(
-                org, ends, kinds, self.resolution, self.inv_resolution, max_steps, ids,
-                n_jobs - done, from_saved, *saved, self._table_keys, self._table_vals,
-                self._block_keys, self._counters, True, self._block_stamp, bits,
-                self._block_stamp, bits, sid, self._touched, int(self._counters[1]),
-                no_rays, no_int, no_float, 0)
-            self._counters[1] = nt
+            status, job = K.walk_rays(
+                org, ends, kinds, self.resolution, self.inv_resolution, max_steps,
+                jobs[0][done:], n_jobs - done, from_saved, *saved, self._table_keys,
+                self._table_vals, self._block_keys, self._counters, self._block_stamp,
+                self._scan_bits, sid)
             done += job
             if status != K.DONE:
-                self._grow(status)
+                self._grow_blocks()
+
+    def _walk_parallel(self, org, ends, kinds, side, max_steps, sid):
+        """The threads' walks and the merge of their sets; returns the deferred rays (ids,
+        saved walk integers, saved walk floats), in group order."""
+        c = PARALLEL_CHUNKS
+        groups = [np.flatnonzero(side == g) for g in range(c)]
+        longest_group = max(len(g) for g in groups) + 1
+        ray_ids = np.zeros((c, longest_group), dtype=np.int64)
+        for k, g in enumerate(groups):
+            ray_ids[k, :len(g)] = g
+        n_rays = np.array([len(g) for g in groups], dtype=np.int64)
+        words = max(self._chunk_touched_next, K.GRID_WORDS)
+        if self._chunk_touched.shape[1] < words:
+            self._chunk_touched = np.empty((c, words), dtype=np.int64)
+        cap = self._chunk_touched.shape[1] // K.GRID_WORDS
+        if self._grid_meta.shape[1] < cap:
+            self._grid_meta = np.zeros((c, cap), dtype=np.int64)
+            self._grid_visited = np.empty((c, cap), dtype=np.int64)
+        grid_lo, grid_n, wanted = self._walk_grid(org, ends, kinds, cap)
+        if wanted > cap:
+            cells = min(wanted, GRID_MAX_CELLS)
+            self._chunk_touched_next = K.GRID_WORDS << (cells - 1).bit_length()
+        n_cells = np.zeros(c, dtype=np.int64)
+        n_defer = np.zeros(c, dtype=np.int64)
+        d_ray = np.empty((c, longest_group), dtype=np.int64)
+        d_int = np.empty((c, longest_group, K.DEFER_INTS), dtype=np.int64)
+        d_float = np.empty((c, longest_group, K.DEFER_FLOATS), dtype=np.float64)
+        K.walk_rays_grid_parallel(org, ends, kinds, self.resolution, self.inv_resolution,
+                                  max_steps, ray_ids, n_rays, self._table_keys,
+                                  self._table_vals, self._block_stamp, self._scan_bits,
+                                  grid_lo, grid_n, self._grid_meta, self._chunk_touched,
+                                  self._grid_visited, sid, n_cells, d_ray, d_int, d_float,
+                                  n_defer)
+        K.merge_grids(self._grid_meta, self._chunk_touched, self._grid_visited, n_cells,
+                      self._block_stamp, self._scan_bits, sid)
+        jobs = tuple(np.concatenate([a[k, :n_defer[k]] for k in range(c)])
+                     for a in (d_ray, d_int, d_float))
+        self.last_deferred_rays = len(jobs[0])
+        return jobs
+
+    def _walk_grid(self, org, ends, kinds, max_cells):
+        """(first block (3,), blocks (3,), cells wanted) of the threads' walk grid: the box of
+        the walked keys, cut to max_cells around the origins (rays leaving it finish serially).
+        """
+        box = np.empty((3, 4), dtype=np.int64)
+        K.walk_box(org, ends, kinds, self.inv_resolution, box)
+        if box[0, 0] > box[0, 1]:   # nothing to walk
+            return np.zeros(3, dtype=np.int64), np.ones(3, dtype=np.int64), 1
+        lo = (box[:, 0] >> K.BLOCK_SHIFT) - GRID_PAD_BLOCKS
+        hi = (box[:, 1] >> K.BLOCK_SHIFT) + GRID_PAD_BLOCKS
+        centre = ((box[:, 2] + box[:, 3]) // 2) >> K.BLOCK_SHIFT
+        n = hi - lo + 1
+        wanted = math.prod(int(v) for v in n)
+        while math.prod(int(v) for v in n) > max_cells:
+            a = int(np.argmax(n))
+            keep = max(1, max_cells // (math.prod(int(v) for v in n) // int(n[a])))
+            lo[a] = min(max(lo[a], centre[a] - keep // 2), hi[a] - keep + 1)
+            n[a] = keep
+            hi[a] = lo[a] + keep - 1
+        return lo, n, wanted
 
     # ---- queries -------------------------------------------------------------------------
     def _lookup(self, points):
@@ -430,8 +458,9 @@ class OccupancyMap:
         entropy = entropy_units / K.ENTROPY_UNITS_PER_BIT
         nbytes = sum(a.nbytes for a in (self._table_keys, self._table_vals, self._block_keys,
                                         self._log_odds, self._known, self._block_stamp,
-                                        self._scan_bits, self._touched, self._chunk_stamp,
-                                        self._chunk_bits, self._chunk_touched))
+                                        self._scan_bits, self._hit_stamp, self._hit_bits,
+                                        self._scan_blocks, self._grid_meta, self._grid_visited,
+                                        self._chunk_touched))
         return {"known": int(known), "occupied": int(occupied), "free": int(known - occupied),
                 "entropy_bits": float(entropy), "bytes": int(nbytes), "blocks": self.n_blocks}
 
