@@ -239,16 +239,22 @@ def truncated_end(ox, oy, oz, dx, dy, dz, max_range_f32):
 
 
 @njit(cache=True)
-def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kinds, ends, side):
+def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kinds, ends, side,
+                  box):
     """Decide per return what it does to the map (KIND_*) and where its walk ends.
 
     origins, points: (N, 3) float32; rows from free_from on hold directions of no-return rays
     (free out to max_range). kinds (N,) int8, ends (N, 3) float32 and side (N,) int8 (the
-    half-plane dy >= 0 of the ray, to split work spatially between threads) are outputs.
+    half-plane dy >= 0 of the ray, to split work spatially between threads) are outputs, and
+    box (3, 4) int64: per axis the smallest and largest voxel key of the walked rays' origins
+    and ends (columns 0, 1) and of their origins alone (columns 2, 3).
     Returns the largest |key difference| sum over walked rays (a bound on walk length).
     """
     mr32 = np.float32(max_range)
     longest = 0
+    for a in range(3):
+        box[a, 0] = box[a, 2] = VOXEL_INDEX_LIMIT
+        box[a, 1] = box[a, 3] = -VOXEL_INDEX_LIMIT
     for i in range(points.shape[0]):
         ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
@@ -281,9 +287,15 @@ def classify_rays(origins, points, free_from, min_range, max_range, inv_res, kin
         ends[i, 0] = ex
         ends[i, 1] = ey
         ends[i, 2] = ez
-        span = (abs(voxel_key(ex, inv_res) - voxel_key(ox, inv_res))
-                + abs(voxel_key(ey, inv_res) - voxel_key(oy, inv_res))
-                + abs(voxel_key(ez, inv_res) - voxel_key(oz, inv_res)))
+        span = 0
+        for a in range(3):
+            ko = voxel_key(origins[i, a], inv_res)
+            ke = voxel_key(ends[i, a], inv_res)
+            span += abs(ke - ko)
+            box[a, 0] = min(box[a, 0], min(ko, ke))
+            box[a, 1] = max(box[a, 1], max(ko, ke))
+            box[a, 2] = min(box[a, 2], ko)
+            box[a, 3] = max(box[a, 3], ko)
         if span > longest:
             longest = span
     return longest
@@ -415,25 +427,6 @@ def walk_rays(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_jobs, fr
     return DONE, n_jobs
 
 
-@njit(cache=True)
-def walk_box(origins, ends, kinds, inv_res, box):
-    """box (3, 4) int64 gets, per axis, the smallest and largest voxel key of the walked rays'
-    origins and ends (columns 0, 1) and of their origins alone (columns 2, 3)."""
-    for a in range(3):
-        box[a, 0] = box[a, 2] = VOXEL_INDEX_LIMIT
-        box[a, 1] = box[a, 3] = -VOXEL_INDEX_LIMIT
-    for i in range(kinds.shape[0]):
-        if kinds[i] != KIND_HIT and kinds[i] != KIND_FREE:
-            continue
-        for a in range(3):
-            ko = voxel_key(origins[i, a], inv_res)
-            ke = voxel_key(ends[i, a], inv_res)
-            box[a, 0] = min(box[a, 0], min(ko, ke))
-            box[a, 1] = max(box[a, 1], max(ko, ke))
-            box[a, 2] = min(box[a, 2], ko)
-            box[a, 3] = max(box[a, 3], ko)
-
-
 GRID_WORDS = BLOCK_VOXELS // 64
 
 
@@ -454,6 +447,7 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
     """
     bx0, by0, bz0 = grid_lo[0], grid_lo[1], grid_lo[2]
     nbx, nby, nbz = grid_n[0], grid_n[1], grid_n[2]
+    unx, uny, unz = np.uint64(nbx), np.uint64(nby), np.uint64(nbz)
     stamp_hi = np.int64(scan_id) << 32
     n_cells = 0
     n_defer = 0
@@ -471,29 +465,32 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
             gx = (kx >> BLOCK_SHIFT) - bx0
             gy = (ky >> BLOCK_SHIFT) - by0
             gz = (kz >> BLOCK_SHIFT) - bz0
-            if gx < 0 or gx >= nbx or gy < 0 or gy >= nby or gz < 0 or gz >= nbz:
+            if (np.uint64(gx) >= unx or np.uint64(gy) >= uny or np.uint64(gz) >= unz):
                 n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
                                      kx, ky, kz, steps, tmx, tmy, tmz)
                 break
             g = (gz * nby + gy) * nbx + gx
             meta = grid_meta[g]
-            if (meta >> 32) != scan_id:   # first visit of this cell in this scan (rare)
-                if n_cells >= grid_cells.shape[0]:   # only if the grid outgrew the list
+            # one test in the common case: visited in this scan and the block exists, that is
+            # meta - stamp_hi in [1, 2^32)
+            if np.uint64(meta - stamp_hi - 1) >= np.uint64(0xFFFFFFFF):
+                if (meta >> 32) != scan_id:   # first visit of this cell in this scan
+                    if n_cells >= grid_cells.shape[0]:   # only if the grid outgrew the list
+                        n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
+                                             kx, ky, kz, steps, tmx, tmy, tmz)
+                        break
+                    slot = find_block(table_keys, table_vals, pack_block(kx, ky, kz))
+                    shared = slot >= 0 and block_stamp[slot] == scan_id
+                    for w in range(GRID_WORDS):
+                        grid_bits[g * GRID_WORDS + w] = scan_bits[slot, w] if shared else 0
+                    meta = stamp_hi | (slot + 1)
+                    grid_meta[g] = meta
+                    grid_cells[n_cells] = g
+                    n_cells += 1
+                if (meta & 0xFFFFFFFF) == 0:   # no such block: the serial walk creates it
                     n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
                                          kx, ky, kz, steps, tmx, tmy, tmz)
                     break
-                slot = find_block(table_keys, table_vals, pack_block(kx, ky, kz))
-                shared = slot >= 0 and block_stamp[slot] == scan_id
-                for w in range(GRID_WORDS):
-                    grid_bits[g * GRID_WORDS + w] = scan_bits[slot, w] if shared else 0
-                meta = stamp_hi | (slot + 1)
-                grid_meta[g] = meta
-                grid_cells[n_cells] = g
-                n_cells += 1
-            if (meta & 0xFFFFFFFF) == 0:
-                n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
-                                     kx, ky, kz, steps, tmx, tmy, tmz)
-                break
             loc = local_index(kx, ky, kz)
             grid_bits[g * GRID_WORDS + (loc >> 6)] |= np.int64(1) << (loc & 63)
             steps += 1
@@ -719,6 +716,8 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
     mask = table_keys.shape[0] - 1
     span = np.int64(np.ceil(max_range * inv_res)) + 2
     buf = np.empty((3 * span + 8, 3), dtype=np.int64)
+    cache_pl = np.full(ENTROPY_CACHE, np.nan, dtype=np.float32)
+    cache_p = np.empty(ENTROPY_CACHE)
     pos = 0
     for j in range(dirs.shape[0]):
         offsets[j] = pos
@@ -759,7 +758,13 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
                     hs = (hs + 1) & mask
             is_known = cur_slot >= 0 and known[cur_slot, loc] != 0
             L = log_odds[cur_slot, loc] if is_known else np.float32(0.0)
-            o = probability_of(L) if is_known else 0.5
+            o = 0.5
+            if is_known:   # p(L) memoized like H: log-odds take few distinct values
+                m = memo_index(L)
+                if cache_pl[m] != L:
+                    cache_pl[m] = L
+                    cache_p[m] = probability_of(L)
+                o = cache_p[m]
             L_hit = updated(L, hit, lo, hi)
             L_miss = updated(L, miss, lo, hi)
             h = 1.0
@@ -849,6 +854,20 @@ def realized_from_record(offsets, rec_block, rec_local, rec_h, table_keys, table
                 h_now = cache_h[m]
             s += rec_h[t] - h_now
         out[j] = s
+
+
+@njit(cache=True, parallel=True)
+def realized_from_record_parallel(offsets, rec_block, rec_local, rec_h, table_keys, table_vals,
+                                  log_odds, known, out, cache_l, cache_h):
+    """realized_from_record on fixed contiguous chunks of the rays (one memo row each) in
+    parallel; each r*_j is summed in the same order as serially."""
+    k = out.shape[0]
+    n_chunks = cache_l.shape[0]
+    for c in prange(n_chunks):
+        a = k * c // n_chunks
+        b = k * (c + 1) // n_chunks
+        realized_from_record(offsets[a:b + 1], rec_block, rec_local, rec_h, table_keys,
+                             table_vals, log_odds, known, out[a:b], cache_l[c], cache_h[c])
 
 
 @njit(cache=True)

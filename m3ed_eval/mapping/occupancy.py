@@ -81,9 +81,12 @@ class RayProbe:
     def realized_gain(self, occupancy_map: "OccupancyMap") -> np.ndarray:
         out = np.zeros(len(self.voxel_counts), dtype=np.float64)
         m = occupancy_map
-        K.realized_from_record(self._offsets, self._block, self._local, self._h_before,
-                               m._table_keys, m._table_vals, m._log_odds, m._known, out,
-                               m._entropy_cache[0][0], m._entropy_cache[1][0])
+        args = (self._offsets, self._block, self._local, self._h_before, m._table_keys,
+                m._table_vals, m._log_odds, m._known, out)
+        if len(out) >= PARALLEL_MIN_GAIN_RAYS and numba.get_num_threads() > 1:
+            K.realized_from_record_parallel(*args, *m._entropy_cache)
+        else:
+            K.realized_from_record(*args, m._entropy_cache[0][0], m._entropy_cache[1][0])
         return out
 
 
@@ -219,8 +222,9 @@ class OccupancyMap:
         kinds = np.empty(n, dtype=np.int8)
         ends = np.empty((n, 3), dtype=np.float32)
         side = np.full(n, -1, dtype=np.int8)
+        box = np.empty((3, 4), dtype=np.int64)
         longest = K.classify_rays(org, pts, n_ret, self.min_range, self.max_range,
-                                  self.inv_resolution, kinds, ends, side)
+                                  self.inv_resolution, kinds, ends, side, box)
         self._scan_id += 1
         sid = self._scan_id
         start = 0
@@ -232,7 +236,7 @@ class OccupancyMap:
             if status == K.DONE:
                 break
             self._grow_blocks()
-        self._walk_free(org, ends, kinds, side, longest + 8, sid)
+        self._walk_free(org, ends, kinds, side, box, longest + 8, sid)
         # every voxel of the scan is in its block's touched set now (hits in the hit set)
         n_blocks = K.stamped_blocks(self._block_stamp, self.n_blocks, sid, self._scan_blocks)
         args = (self._scan_blocks, self._scan_bits.view(np.uint64), self._hit_stamp,
@@ -288,7 +292,7 @@ class OccupancyMap:
             if start < pts.shape[0]:
                 self._grow_blocks()
 
-    def _walk_free(self, org, ends, kinds, side, max_steps, sid):
+    def _walk_free(self, org, ends, kinds, side, box, max_steps, sid):
         """Add the free voxels of every walked ray to its block's touched set (scan_bits).
 
         Large scans are walked by PARALLEL_CHUNKS threads, one half-plane of ray directions
@@ -301,7 +305,7 @@ class OccupancyMap:
         no_int = np.zeros((1, K.DEFER_INTS), dtype=np.int64)
         no_float = np.zeros((1, K.DEFER_FLOATS), dtype=np.float64)
         if kinds.shape[0] >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
-            jobs = self._walk_parallel(org, ends, kinds, side, max_steps, sid)
+            jobs = self._walk_parallel(org, ends, kinds, side, box, max_steps, sid)
             from_saved = True
         else:
             jobs = (np.flatnonzero(side >= 0), no_int, no_float)
@@ -319,7 +323,7 @@ class OccupancyMap:
             if status != K.DONE:
                 self._grow_blocks()
 
-    def _walk_parallel(self, org, ends, kinds, side, max_steps, sid):
+    def _walk_parallel(self, org, ends, kinds, side, box, max_steps, sid):
         """The threads' walks and the merge of their sets; returns the deferred rays (ids,
         saved walk integers, saved walk floats), in group order."""
         c = PARALLEL_CHUNKS
@@ -336,7 +340,7 @@ class OccupancyMap:
         if self._grid_meta.shape[1] < cap:
             self._grid_meta = np.zeros((c, cap), dtype=np.int64)
             self._grid_visited = np.empty((c, cap), dtype=np.int64)
-        grid_lo, grid_n, wanted = self._walk_grid(org, ends, kinds, cap)
+        grid_lo, grid_n, wanted = _walk_grid(box, cap)
         if wanted > cap:
             cells = min(wanted, GRID_MAX_CELLS)
             self._chunk_touched_next = K.GRID_WORDS << (cells - 1).bit_length()
@@ -357,27 +361,6 @@ class OccupancyMap:
                      for a in (d_ray, d_int, d_float))
         self.last_deferred_rays = len(jobs[0])
         return jobs
-
-    def _walk_grid(self, org, ends, kinds, max_cells):
-        """(first block (3,), blocks (3,), cells wanted) of the threads' walk grid: the box of
-        the walked keys, cut to max_cells around the origins (rays leaving it finish serially).
-        """
-        box = np.empty((3, 4), dtype=np.int64)
-        K.walk_box(org, ends, kinds, self.inv_resolution, box)
-        if box[0, 0] > box[0, 1]:   # nothing to walk
-            return np.zeros(3, dtype=np.int64), np.ones(3, dtype=np.int64), 1
-        lo = (box[:, 0] >> K.BLOCK_SHIFT) - GRID_PAD_BLOCKS
-        hi = (box[:, 1] >> K.BLOCK_SHIFT) + GRID_PAD_BLOCKS
-        centre = ((box[:, 2] + box[:, 3]) // 2) >> K.BLOCK_SHIFT
-        n = hi - lo + 1
-        wanted = math.prod(int(v) for v in n)
-        while math.prod(int(v) for v in n) > max_cells:
-            a = int(np.argmax(n))
-            keep = max(1, max_cells // (math.prod(int(v) for v in n) // int(n[a])))
-            lo[a] = min(max(lo[a], centre[a] - keep // 2), hi[a] - keep + 1)
-            n[a] = keep
-            hi[a] = lo[a] + keep - 1
-        return lo, n, wanted
 
     # ---- queries -------------------------------------------------------------------------
     def _lookup(self, points):
@@ -517,3 +500,24 @@ def _logodds_threshold(p):
     if not 0.0 <= p < 1.0:
         raise InputError(f"OccupancyMap: min_probability must be in [0, 1), got {p}")
     return -np.inf if p == 0.0 else float(math.log(p / (1.0 - p)))
+
+
+def _walk_grid(box, max_cells):
+    """(first block (3,), blocks (3,), cells wanted) of the threads' walk grid: the box of
+    the walked keys (classify_rays' box), cut to max_cells around the origins (rays
+    leaving it finish serially).
+    """
+    if box[0, 0] > box[0, 1]:   # nothing to walk
+        return np.zeros(3, dtype=np.int64), np.ones(3, dtype=np.int64), 1
+    lo = (box[:, 0] >> K.BLOCK_SHIFT) - GRID_PAD_BLOCKS
+    hi = (box[:, 1] >> K.BLOCK_SHIFT) + GRID_PAD_BLOCKS
+    centre = ((box[:, 2] + box[:, 3]) // 2) >> K.BLOCK_SHIFT
+    n = hi - lo + 1
+    wanted = math.prod(int(v) for v in n)
+    while math.prod(int(v) for v in n) > max_cells:
+        a = int(np.argmax(n))
+        keep = max(1, max_cells // (math.prod(int(v) for v in n) // int(n[a])))
+        lo[a] = min(max(lo[a], centre[a] - keep // 2), hi[a] - keep + 1)
+        n[a] = keep
+        hi[a] = lo[a] + keep - 1
+    return lo, n, wanted
