@@ -605,7 +605,7 @@ def stamped_blocks(block_stamp, n_blocks, scan_id, out):
 
 @njit(cache=True)
 def apply_updates(blocks, first, last, scan_bits, hit_stamp, hit_bits, scan_id, log_odds,
-                  known, hit, miss, lo, hi, totals, cache_l, cache_h):
+                  known, hit, miss, lo, hi, totals):
     """Update every voxel of the scan's touched sets of blocks[first:last]: hit where the
     hit set has it, miss elsewhere.
 
@@ -614,8 +614,19 @@ def apply_updates(blocks, first, last, scan_bits, hit_stamp, hit_bits, scan_id, 
     [known, occupied, entropy of known voxels in units of 2^-32 bit] and the counts
     [voxels updated, voxels hit] (integers add up the same in any order: totals never
     depend on threads); hit, miss, lo, hi float32.
+    Log-odds take few distinct values, so each (value, hit or miss) transition is memoized:
+    the new value, and the entropy units and occupancy before and after.
     """
     one = np.uint64(1)
+    memo_l = np.full((2, ENTROPY_CACHE), np.nan, dtype=np.float32)
+    memo_after = np.empty((2, ENTROPY_CACHE), dtype=np.float32)
+    memo_units = np.empty((2, ENTROPY_CACHE, 2), dtype=np.int64)   # before, after
+    memo_occ = np.empty((2, ENTROPY_CACHE, 2), dtype=np.int64)
+    n_new = 0
+    n_occ = 0
+    units = 0
+    n_upd = 0
+    n_hit = 0
     for b in range(first, last):
         slot = blocks[b]
         hits_live = hit_stamp[slot] == scan_id
@@ -626,43 +637,44 @@ def apply_updates(blocks, first, last, scan_bits, hit_stamp, hit_bits, scan_id, 
                 tz = np.int64(trailing_zeros(bits))
                 bits &= bits - one
                 loc = wi * 64 + tz
-                is_hit = (hbits >> np.uint64(tz)) & one
+                h = np.int64((hbits >> np.uint64(tz)) & one)
                 before = log_odds[slot, loc]
-                if known[slot, loc]:
-                    m = memo_index(before)
-                    if cache_l[m] != before:
-                        cache_l[m] = before
-                        cache_h[m] = entropy_bits(probability_of(before))
-                    totals[2] -= entropy_fixed(cache_h[m])
-                    if before > 0:
-                        totals[1] -= 1
-                else:
-                    totals[0] += 1
-                    known[slot, loc] = 1
-                after = updated(before, hit if is_hit else miss, lo, hi)
-                log_odds[slot, loc] = after
-                m = memo_index(after)
-                if cache_l[m] != after:
-                    cache_l[m] = after
-                    cache_h[m] = entropy_bits(probability_of(after))
-                totals[2] += entropy_fixed(cache_h[m])
-                if after > 0:
-                    totals[1] += 1
-                totals[3] += 1
-                totals[4] += np.int64(is_hit)
+                m = memo_index(before)
+                if memo_l[h, m] != before:
+                    after = updated(before, hit if h else miss, lo, hi)
+                    memo_l[h, m] = before
+                    memo_after[h, m] = after
+                    memo_units[h, m, 0] = entropy_fixed(entropy_bits(probability_of(before)))
+                    memo_units[h, m, 1] = entropy_fixed(entropy_bits(probability_of(after)))
+                    memo_occ[h, m, 0] = 1 if before > 0 else 0
+                    memo_occ[h, m, 1] = 1 if after > 0 else 0
+                kn = np.int64(known[slot, loc])
+                # an unknown voxel counts nothing before (known 0: no entropy, not occupied)
+                n_new += 1 - kn
+                units += memo_units[h, m, 1] - kn * memo_units[h, m, 0]
+                n_occ += memo_occ[h, m, 1] - kn * memo_occ[h, m, 0]
+                known[slot, loc] = 1
+                log_odds[slot, loc] = memo_after[h, m]
+                n_upd += 1
+                n_hit += h
+    totals[0] += n_new
+    totals[1] += n_occ
+    totals[2] += units
+    totals[3] += n_upd
+    totals[4] += n_hit
 
 
 @njit(cache=True, parallel=True)
 def apply_updates_parallel(blocks, n_blocks, scan_bits, hit_stamp, hit_bits, scan_id, log_odds,
-                           known, hit, miss, lo, hi, chunk_totals, cache_l, cache_h):
-    """apply_updates on fixed chunks of the blocks (one row of chunk_totals / cache_* each)
-    in parallel; the chunks hold disjoint voxels."""
+                           known, hit, miss, lo, hi, chunk_totals):
+    """apply_updates on fixed chunks of the blocks (one row of chunk_totals each) in
+    parallel; the chunks hold disjoint voxels."""
     n_chunks = chunk_totals.shape[0]
     for c in prange(n_chunks):
         chunk_totals[c, :] = 0
         apply_updates(blocks, n_blocks * c // n_chunks, n_blocks * (c + 1) // n_chunks,
                       scan_bits, hit_stamp, hit_bits, scan_id, log_odds, known, hit, miss, lo,
-                      hi, chunk_totals[c], cache_l[c], cache_h[c])
+                      hi, chunk_totals[c])
 
 
 @njit(cache=True)

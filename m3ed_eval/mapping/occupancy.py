@@ -243,13 +243,11 @@ class OccupancyMap:
                 self._hit_bits.view(np.uint64), sid, self._log_odds, self._known, self._hit,
                 self._miss, self._lo, self._hi)
         if n >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
-            K.apply_updates_parallel(args[0], n_blocks, *args[1:], self._chunk_totals,
-                                     *self._entropy_cache)
+            K.apply_updates_parallel(args[0], n_blocks, *args[1:], self._chunk_totals)
             totals = self._chunk_totals.sum(axis=0)
         else:
             self._chunk_totals[0] = 0
-            K.apply_updates(args[0], 0, n_blocks, *args[1:], self._chunk_totals[0],
-                            self._entropy_cache[0][0], self._entropy_cache[1][0])
+            K.apply_updates(args[0], 0, n_blocks, *args[1:], self._chunk_totals[0])
             totals = self._chunk_totals[0]
         self._totals += totals[:3]
         n_touched, n_occupied = int(totals[3]), int(totals[4])
