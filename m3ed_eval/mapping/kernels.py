@@ -716,8 +716,7 @@ def lookup_log_odds(points, inv_res, table_keys, table_vals, log_odds, known, ou
 
 @njit(cache=True)
 def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds, known,
-              hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets,
-              cache_l, cache_h):
+              hit, miss, lo, hi, record, gains, counts, rec_block, rec_local, rec_h, offsets):
     """Expected gain (DESIGN 5) of rays from origins along dirs out to max_range.
 
     V_j = the free walk plus the end voxel (both ends included). With `record`, the voxels and
@@ -728,8 +727,15 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
     mask = table_keys.shape[0] - 1
     span = np.int64(np.ceil(max_range * inv_res)) + 2
     buf = np.empty((3 * span + 8, 3), dtype=np.int64)
-    cache_pl = np.full(ENTROPY_CACHE, np.nan, dtype=np.float32)
-    cache_p = np.empty(ENTROPY_CACHE)
+    g_block = np.empty(buf.shape[0], dtype=np.int64)
+    g_local = np.empty(buf.shape[0], dtype=np.int64)
+    g_known = np.empty(buf.shape[0], dtype=np.bool_)
+    g_l = np.empty(buf.shape[0], dtype=np.float32)
+    memo_l = np.full(ENTROPY_CACHE, np.nan, dtype=np.float32)
+    memo_v = np.empty((ENTROPY_CACHE, 4))
+    zero = np.float32(0.0)
+    unknown_h_hit = entropy_bits(probability_of(updated(zero, hit, lo, hi)))
+    unknown_h_miss = entropy_bits(probability_of(updated(zero, miss, lo, hi)))
     pos = 0
     for j in range(dirs.shape[0]):
         offsets[j] = pos
@@ -750,9 +756,8 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
         buf[n, 1] = voxel_key(ey, inv_res)
         buf[n, 2] = voxel_key(ez, inv_res)
         n += 1
-        prod_free = 1.0      # probability that the beam got through all voxels so far
-        miss_gain = 0.0      # entropy removed by misses on all voxels so far
-        r = 0.0
+        # gather the voxels' states first: these loads do not depend on each other, so
+        # their cache misses overlap
         cur_key = np.int64(EMPTY)
         cur_slot = np.int64(-1)
         for k in range(n):
@@ -768,40 +773,33 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
                         cur_slot = table_vals[hs]
                         break
                     hs = (hs + 1) & mask
-            is_known = cur_slot >= 0 and known[cur_slot, loc] != 0
-            L = log_odds[cur_slot, loc] if is_known else np.float32(0.0)
-            o = 0.5
-            if is_known:   # p(L) memoized like H: log-odds take few distinct values
+            g_block[k] = bkey
+            g_local[k] = loc
+            g_known[k] = cur_slot >= 0 and known[cur_slot, loc] != 0
+            g_l[k] = log_odds[cur_slot, loc] if g_known[k] else np.float32(0.0)
+        prod_free = 1.0      # probability that the beam got through all voxels so far
+        miss_gain = 0.0      # entropy removed by misses on all voxels so far
+        r = 0.0
+        for k in range(n):
+            if g_known[k]:
+                # p, H, H after a hit, H after a miss: functions of L, memoized by L
+                L = g_l[k]
                 m = memo_index(L)
-                if cache_pl[m] != L:
-                    cache_pl[m] = L
-                    cache_p[m] = probability_of(L)
-                o = cache_p[m]
-            L_hit = updated(L, hit, lo, hi)
-            L_miss = updated(L, miss, lo, hi)
-            h = 1.0
-            h_hit = 0.0
-            h_miss = 0.0
-            for which in range(3):
-                v = L if which == 0 else (L_hit if which == 1 else L_miss)
-                if which == 0 and not is_known:
-                    continue
-                m = memo_index(v)
-                if cache_l[m] != v:
-                    cache_l[m] = v
-                    cache_h[m] = entropy_bits(probability_of(v))
-                if which == 0:
-                    h = cache_h[m]
-                elif which == 1:
-                    h_hit = cache_h[m]
-                else:
-                    h_miss = cache_h[m]
+                if memo_l[m] != L:
+                    memo_l[m] = L
+                    memo_v[m, 0] = probability_of(L)
+                    memo_v[m, 1] = entropy_bits(probability_of(L))
+                    memo_v[m, 2] = entropy_bits(probability_of(updated(L, hit, lo, hi)))
+                    memo_v[m, 3] = entropy_bits(probability_of(updated(L, miss, lo, hi)))
+                o, h, h_hit, h_miss = memo_v[m, 0], memo_v[m, 1], memo_v[m, 2], memo_v[m, 3]
+            else:
+                o, h, h_hit, h_miss = 0.5, 1.0, unknown_h_hit, unknown_h_miss
             r += prod_free * o * (miss_gain + h - h_hit)
             miss_gain += h - h_miss
             prod_free *= 1.0 - o
             if record:
-                rec_block[pos] = bkey
-                rec_local[pos] = loc
+                rec_block[pos] = g_block[k]
+                rec_local[pos] = g_local[k]
                 rec_h[pos] = h
             pos += 1
         r += prod_free * miss_gain
@@ -816,8 +814,8 @@ def gain_rays(origins, dirs, max_range, res, inv_res, table_keys, table_vals, lo
 @njit(cache=True, parallel=True)
 def gain_rays_parallel(origins, dirs, max_range, res, inv_res, table_keys, table_vals, log_odds,
                        known, hit, miss, lo, hi, record, gains, counts, rec_block, rec_local,
-                       rec_h, offsets, span, used, cache_l, cache_h):
-    """gain_rays on fixed contiguous halves of the rays (one memo row each) in parallel.
+                       rec_h, offsets, span, used):
+    """gain_rays on fixed contiguous halves of the rays in parallel.
 
     Half c records from rec_*[first_c * span] on and writes its offsets (relative to its own
     records) to offsets[first_c + c : last_c + c + 1]; used[c] gets its record count.
@@ -832,7 +830,7 @@ def gain_rays_parallel(origins, dirs, max_range, res, inv_res, table_keys, table
         used[c] = gain_rays(origins[a:b], dirs[a:b], max_range, res, inv_res, table_keys,
                             table_vals, log_odds, known, hit, miss, lo, hi, record, gains[a:b],
                             counts[a:b], rec_block[r0:r1], rec_local[r0:r1], rec_h[r0:r1],
-                            offsets[a + c:b + c + 1], cache_l[c], cache_h[c])
+                            offsets[a + c:b + c + 1])
 
 
 @njit(cache=True)

@@ -400,7 +400,7 @@ class OccupancyMap:
             c = PARALLEL_CHUNKS
             raw = np.empty(k + c, dtype=np.int64)
             used = np.zeros(c, dtype=np.int64)
-            K.gain_rays_parallel(*args, raw, span, used, *self._entropy_cache)
+            K.gain_rays_parallel(*args, raw, span, used)
             if not record:
                 return gains, counts
             parts_off, parts = [np.zeros(1, dtype=np.int64)], []
@@ -414,7 +414,7 @@ class OccupancyMap:
             rec = [np.concatenate([r[sl] for sl in parts]) for r in (rec_block, rec_local, rec_h)]
             return RayProbe(gains, counts, offsets, *rec)
         offsets = np.empty(k + 1, dtype=np.int64)
-        used = K.gain_rays(*args, offsets, self._entropy_cache[0][0], self._entropy_cache[1][0])
+        used = K.gain_rays(*args, offsets)
         if record:
             return RayProbe(gains, counts, offsets, rec_block[:used].copy(),
                             rec_local[:used].copy(), rec_h[:used].copy())
