@@ -446,8 +446,7 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
     cells (for merge_grids). Returns (cells visited, rays deferred).
     """
     bx0, by0, bz0 = grid_lo[0], grid_lo[1], grid_lo[2]
-    nbx, nby, nbz = grid_n[0], grid_n[1], grid_n[2]
-    unx, uny, unz = np.uint64(nbx), np.uint64(nby), np.uint64(nbz)
+    unx, uny, unz = np.uint64(grid_n[0]), np.uint64(grid_n[1]), np.uint64(grid_n[2])
     stamp_hi = np.int64(scan_id) << 32
     n_cells = 0
     n_defer = 0
@@ -462,14 +461,15 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
             continue
         steps = 0
         while True:
-            gx = (kx >> BLOCK_SHIFT) - bx0
-            gy = (ky >> BLOCK_SHIFT) - by0
-            gz = (kz >> BLOCK_SHIFT) - bz0
-            if (np.uint64(gx) >= unx or np.uint64(gy) >= uny or np.uint64(gz) >= unz):
+            # unsigned offsets: one test per axis, and indices without negative wraparound
+            gx = np.uint64((kx >> BLOCK_SHIFT) - bx0)
+            gy = np.uint64((ky >> BLOCK_SHIFT) - by0)
+            gz = np.uint64((kz >> BLOCK_SHIFT) - bz0)
+            if gx >= unx or gy >= uny or gz >= unz:
                 n_defer = _save_walk(defer_ray, defer_int, defer_float, n_defer, i,
                                      kx, ky, kz, steps, tmx, tmy, tmz)
                 break
-            g = (gz * nby + gy) * nbx + gx
+            g = (gz * uny + gy) * unx + gx
             meta = grid_meta[g]
             # one test in the common case: visited in this scan and the block exists, that is
             # meta - stamp_hi in [1, 2^32)
@@ -482,7 +482,8 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
                     slot = find_block(table_keys, table_vals, pack_block(kx, ky, kz))
                     shared = slot >= 0 and block_stamp[slot] == scan_id
                     for w in range(GRID_WORDS):
-                        grid_bits[g * GRID_WORDS + w] = scan_bits[slot, w] if shared else 0
+                        grid_bits[g * np.uint64(GRID_WORDS) + np.uint64(w)] = (
+                            scan_bits[slot, w] if shared else 0)
                     meta = stamp_hi | (slot + 1)
                     grid_meta[g] = meta
                     grid_cells[n_cells] = g
@@ -492,7 +493,8 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
                                          kx, ky, kz, steps, tmx, tmy, tmz)
                     break
             loc = local_index(kx, ky, kz)
-            grid_bits[g * GRID_WORDS + (loc >> 6)] |= np.int64(1) << (loc & 63)
+            word = g * np.uint64(GRID_WORDS) + np.uint64(loc >> 6)
+            grid_bits[word] |= np.int64(1) << (loc & 63)
             steps += 1
             if steps > max_steps:
                 break
