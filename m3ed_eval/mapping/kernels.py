@@ -437,10 +437,11 @@ def walk_rays_grid(origins, ends, kinds, res, inv_res, max_steps, ray_ids, n_job
     """walk_rays for one thread: no allocation, its touched set in a dense grid of blocks.
 
     The grid covers blocks grid_lo + [0, grid_n) per axis; cell g = (z * ny + y) * nx + x
-    holds grid_meta[g] = scan_id << 32 | (slot + 1) (slot -1: no such block) once this scan
-    visited it, and its 512-bit set grid_bits[8g : 8g + 8], started from the block's shared
-    set (the scan's hits). So each step costs a few integer operations and two loads,
-    without the block-change test and hash lookup of walk_rays, whose branch mispredicts.
+    holds grid_meta[g] = scan_id << 32 | (slot + 1) (slot -1: no such block; scan ids stay
+    below 2^31) once this scan visited it, and its 512-bit set grid_bits[8g : 8g + 8], started
+    from the block's shared set (the scan's hits). So each step costs a few integer
+    operations and two loads, without the block-change test and hash lookup of walk_rays,
+    whose branch mispredicts.
     A ray that meets a missing block or leaves the grid is saved to defer_* (to be finished
     by walk_rays); the shared table and sets are only read. grid_cells lists the visited
     cells (for merge_grids). Returns (cells visited, rays deferred).
