@@ -466,7 +466,11 @@ def test_ply_export_is_readable(tmp_path):
 
 
 def test_parallel_walk_gives_the_serial_map(monkeypatch):
-    """Big scans are walked by two threads with a serial finish; the map must not change."""
+    """Big scans are walked by two threads with a serial finish; the map must not change.
+
+    The third map gets thread grids of only 100 words (a few 8^3 cells), so most rays leave
+    their thread's grid and are finished by the serial walk: the hand-over path.
+    """
     import m3ed_eval.mapping.occupancy as occupancy
     rng = np.random.default_rng(21)
     scans = []
@@ -474,7 +478,7 @@ def test_parallel_walk_gives_the_serial_map(monkeypatch):
         o = np.array([0.9 * s, 0.2, 1.1])
         scans.append((o, o + rng.normal(size=(6000, 3)) * [6.0, 6.0, 1.0]))
     maps = []
-    # serial; parallel (deferring rays at the frontier); parallel with tiny thread buffers
+    # serial; parallel (deferring rays at the frontier); parallel with tiny thread grids
     for min_rays, buffer in ((10 ** 9, None), (1024, None), (1024, 100)):
         monkeypatch.setattr(occupancy, "PARALLEL_MIN_RAYS", min_rays)
         m = OccupancyMap(resolution=0.2, max_range=8.0, initial_blocks=16)
