@@ -14,7 +14,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError, RunFailed
-from .learners import LEARNERS, ONLINE_LEARNERS, HindsightLearner, check_learner_params, make_learner
+from .learners import LEARNERS, ONLINE_LEARNERS, HindsightLearner, check_learner_params, make_learner, regret
 from .noise import NOISE_KINDS, NOISE_STREAM, RAY_SAMPLE_STREAM, apply_noise, check_noise_params, scan_rng
 from .progress import progress
 from .report import (
@@ -330,18 +330,16 @@ class _Pass:
         def reduction(mae):
             return 100.0 * (1.0 - mae / base_mae) if (mae is not None and base_mae) else None
 
-        for name in self.cfg.learners:
+        # baseline is always scored (reductions are relative to it) and reported first
+        names = self.cfg.learners if "baseline" in self.cfg.learners else ("baseline",) + tuple(self.cfg.learners)
+        for name in names:
             if name == "hindsight" or name not in t.per_learner:
                 continue
             tl = t.per_learner[name]
             mae = mean(tl.loss_sum, t.rays)
-            reg = tl.loss_sum - self.hindsight.total_loss() if (name == "apg" and self.hindsight) else None
+            reg = regret(tl.loss_sum, self.hindsight) if (name == "apg" and self.hindsight) else None
             rows.append(dict(common, learner=name, mae=mae, mae_view=mean(tl.view_error_sum, t.steps),
                              reduction_pct=reduction(mae), regret=reg))
-        if "baseline" not in self.cfg.learners:  # computed for the reduction, reported too
-            tl = t.per_learner["baseline"]
-            rows.insert(0, dict(common, learner="baseline", mae=base_mae, mae_view=mean(tl.view_error_sum, t.steps),
-                                reduction_pct=reduction(base_mae), regret=None))
         if self.hindsight is not None:
             l_star = self.hindsight.total_loss()
             views = self.hindsight.view_errors()
@@ -352,17 +350,15 @@ class _Pass:
         return rows
 
 
-def _metadata_text(ds):
-    for holder, attr in ((ds, "metadata_text"), (ds.info, "raw"), (ds.info, "metadata_text"), (ds.info, "text")):
-        value = getattr(holder, attr, None)
-        if value is not None:
-            return value
-    return None
+def _sensor_metadata(ds):
+    """The parsed sensor metadata (hashed with sorted keys: the same sensor gives the same digest
+    from an M3ED file, a bag or a converted bag); None for sources without it (PointCloud2)."""
+    return getattr(ds.info, "raw", None) if ds.info is not None else None
 
 
 def _config_document(config: RunConfig, ds, data_path) -> dict:
     files = list(ds.input_files()) if hasattr(ds, "input_files") else [data_path]
-    meta = _metadata_text(ds)
+    meta = _sensor_metadata(ds)
     records = [input_file_record(p, meta if i == 0 else None) for i, p in enumerate(files)]
     info = ds.info
     return {
@@ -430,7 +426,7 @@ def run_evaluation(data_path, config: RunConfig, out_dir=None, quiet: bool = Fal
 
     try:
         for i, noise in enumerate(config.noise):
-            pass_ds = ds if i == 0 else open_dataset(data_path, **config.dataset_options())
+            pass_ds = ds  # readers restart (and reset their skip counts) on each iteration
             run_pass = _Pass(config, noise, steps_writer, timing_writer)
             current[:] = [run_pass, pass_ds]
             t_start = time.perf_counter()

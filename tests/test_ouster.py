@@ -405,3 +405,17 @@ def test_destagger_matches_ouster_sdk(mode, beams):
     xyz = rng.random((info.h, info.w, 3))
     np.testing.assert_array_equal(ous.destagger(xyz, info), core.destagger(si, xyz))
     np.testing.assert_array_equal(ous.destagger(ous.destagger(xyz, info), info, inverse=True), xyz)
+
+
+def test_sweep_range_m_is_metres_on_valid_pixels_and_zero_elsewhere():
+    info = ous.parse_metadata(ous.make_metadata("512x10", beams=16))
+    rng = np.random.default_rng(5)
+    range_mm = rng.integers(0, 50_000, (info.h, info.w)).astype(np.uint32)
+    column_valid = rng.random(info.w) < 0.8
+    ts = np.arange(info.w, dtype=np.uint64) * np.uint64(195_000)
+    sweep = ous.decode_sweep(ous.encode_sweep(range_mm, info, ts, column_valid=column_valid), info)
+    expected = np.where((range_mm > 0) & column_valid[None, :], range_mm / 1000.0, 0.0)
+    np.testing.assert_allclose(sweep.range_m, expected, rtol=1e-15, atol=0)
+    extra = sweep.scan_extra()
+    np.testing.assert_array_equal(extra["column_valid"], column_valid)
+    assert extra["frame_id"] == sweep.frame_id

@@ -223,24 +223,18 @@ class M3EDDataset:
                 if poses_per_column is None:
                     self._skip("outside_pose_table")
                     continue
-                valid = sweep.valid
                 yield Scan(
                     index=int(i),
                     ts_start_us=ts_start_us,
                     ts_end_us=ts_end_us,
                     xyz=sweep.xyz,
-                    range_m=np.where(valid, sweep.range_mm * 0.001, 0.0),
-                    valid=valid,
+                    range_m=sweep.range_m,
+                    valid=sweep.valid,
                     column_ts_us=column_ts_us,
                     column_poses=poses_per_column,
                     lut_direction=direction,
                     lut_offset=offset,
-                    extra={
-                        "frame_id": sweep.frame_id,
-                        "reflectivity": sweep.reflectivity,
-                        # columns that never arrived have a beam direction but no measurement
-                        "column_valid": sweep.column_valid,
-                    },
+                    extra=sweep.scan_extra(),
                 )
 
     def _skip(self, reason: str) -> None:

@@ -166,7 +166,13 @@ class Sweep:
 
     @property
     def range_m(self) -> np.ndarray:
-        return self.range_mm * 0.001
+        """Ranges in metres where `valid`, 0 elsewhere (no return, invalid column, outside the window)."""
+        return np.where(self.valid, self.range_mm * 0.001, 0.0)
+
+    def scan_extra(self) -> dict:
+        """The per-sweep facts a Scan carries along (Scan.extra)."""
+        # columns that never arrived have a beam direction but no measurement
+        return {"frame_id": self.frame_id, "reflectivity": self.reflectivity, "column_valid": self.column_valid}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -587,10 +593,16 @@ def _encode_packets(
 
 
 def window_mask(info: SensorInfo) -> np.ndarray:
-    """(w,) bool: columns inside the column window (start..end inclusive, wrapping past W-1)."""
-    start, end = info.column_window
-    cols = np.arange(info.w)
-    return (cols >= start) & (cols <= end) if start <= end else (cols >= start) | (cols <= end)
+    """(w,) bool, read-only and cached per info: columns inside the column window (start..end
+    inclusive, wrapping past W-1)."""
+    mask = info._cache.get("window_mask")
+    if mask is None:
+        start, end = info.column_window
+        cols = np.arange(info.w)
+        mask = (cols >= start) & (cols <= end) if start <= end else (cols >= start) | (cols <= end)
+        mask.setflags(write=False)
+        info._cache["window_mask"] = mask
+    return mask
 
 
 def decode_sweep(packets: np.ndarray, info: SensorInfo, source: str = "lidar packets") -> Sweep:
@@ -627,9 +639,7 @@ def decode_sweep(packets: np.ndarray, info: SensorInfo, source: str = "lidar pac
         layout["status_offset"], layout["status_bytes"], np.uint32(layout["range_mask"]), layout["refl_bytes"],
         range_mm, reflectivity, signal, nearir, timestamps_ns, measurement_ids, status, column_valid, frame_ids,
     )  # fmt: skip
-    window = info._cache.get("window_mask")
-    if window is None:
-        window = info._cache.setdefault("window_mask", window_mask(info))
+    window = window_mask(info)
     valid = (range_mm > 0) & (column_valid & window)[None, :]
     direction, offset = xyz_lut(info)
     xyz = np.empty((h, w, 3))

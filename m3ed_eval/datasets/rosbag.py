@@ -361,8 +361,8 @@ class RosbagDataset:
             if column_ts_us is None:
                 self._skip("no_valid_columns")
                 continue
-            scan = self._posed_scan(k, sweep.xyz, np.where(sweep.valid, sweep.range_mm * 0.001, 0.0), sweep.valid,
-                                    column_ts_us, direction, offset, {"frame_id": sweep.frame_id, "reflectivity": sweep.reflectivity, "column_valid": sweep.column_valid})  # fmt: skip
+            scan = self._posed_scan(k, sweep.xyz, sweep.range_m, sweep.valid, column_ts_us, direction, offset,
+                                    sweep.scan_extra())
             if scan is not None:
                 yield scan
 

@@ -15,8 +15,8 @@ class PacketFramer:
 
     Packets are grouped by frame id (a sweep ends when the frame id changes); within a sweep a
     repeated packet (same first measurement id) or one outside the column window is dropped.
-    A sweep missing any packet that covers the column window is incomplete: counted in
-    `incomplete` and yielded as None.
+    A sweep missing any packet that covers the column window is incomplete and yielded as None
+    (the reader counts it).
     """
 
     def __init__(self, info: SensorInfo, source: str):
@@ -32,8 +32,6 @@ class PacketFramer:
         in_window = window_mask(info).reshape(-1, cpp).any(axis=1)
         # First measurement id of every packet the sensor sends for one frame.
         self.expected_mids = frozenset((np.nonzero(in_window)[0] * cpp).tolist())
-        self.incomplete = 0
-        self.dropped = 0  # repeated packets, or packets outside the column window
 
     def packet_ids(self, buf: np.ndarray) -> tuple[int, int]:
         """(frame id, first measurement id) of one packet buffer."""
@@ -58,8 +56,7 @@ class PacketFramer:
                 if packets:
                     yield frame, self._finish(packets), first_t
                 frame, first_t, packets = fid, t, {}
-            if mid in packets or mid not in self.expected_mids:
-                self.dropped += 1
+            if mid in packets or mid not in self.expected_mids:  # repeated, or outside the window
                 continue
             packets[mid] = buf[: self.size]
         if packets:
@@ -67,6 +64,5 @@ class PacketFramer:
 
     def _finish(self, packets: dict[int, np.ndarray]) -> np.ndarray | None:
         if len(packets) != len(self.expected_mids):
-            self.incomplete += 1
             return None
         return np.stack([packets[m] for m in sorted(packets)])

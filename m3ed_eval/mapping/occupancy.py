@@ -164,7 +164,6 @@ class OccupancyMap:
         # are the same whatever order (serial or threads) the voxels were updated in
         self._totals = np.zeros(3, dtype=np.int64)
         self._scan_id = 0
-        self.scans_integrated = 0
 
     # ---- storage -------------------------------------------------------------------------
     @property
@@ -251,7 +250,6 @@ class OccupancyMap:
             totals = self._chunk_totals[0]
         self._totals += totals[:3]
         n_touched, n_occupied = int(totals[3]), int(totals[4])
-        self.scans_integrated += 1
         kr, kn = kinds[:n_ret], kinds[n_ret:]
         counts = np.bincount(kr, minlength=5)
         noret_used = int(np.count_nonzero(kn == K.KIND_FREE))
