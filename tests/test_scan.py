@@ -64,3 +64,16 @@ def test_without_a_beam_model_ranges_scale_radially():
     d = scan.directions_sensor()
     np.testing.assert_allclose(np.linalg.norm(d[scan.valid], axis=-1), 1.0, atol=1e-12)
     assert not d[~scan.valid].any()
+
+
+def test_scan_selection_is_a_slice_and_bad_values_name_the_source():
+    import pytest
+
+    from m3ed_eval.datasets.scan import scan_selection
+    from m3ed_eval.errors import InputError
+
+    assert list(range(10)[scan_selection("f", 2, 9, 3)]) == [2, 5, 8]
+    assert list(range(4)[scan_selection("f", None, None, 1)]) == [0, 1, 2, 3]
+    for bad in ((-1, None, 1), (0, -2, 1), (0, None, 0), (0, None, None)):
+        with pytest.raises(InputError, match="^seq_data.h5: scan selection"):
+            scan_selection("seq_data.h5", *bad)

@@ -13,7 +13,7 @@ import numpy as np
 from ..errors import InputError
 from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
 from .poses import PoseTable, column_poses
-from .scan import Scan
+from .scan import Scan, scan_selection
 
 __all__ = ["M3EDDataset", "M3EDWriter", "write_pose_file", "pose_path_for", "read_pose_table"]
 
@@ -127,9 +127,7 @@ class M3EDDataset:
                 raise InputError(f"{path}:/ouster/{what}: expected finite numeric timestamps in microseconds")
         self.ts_start_us = ts_start.astype(np.int64)
         self.ts_end_us = ts_end.astype(np.int64)
-        if step is None or int(step) < 1 or int(start or 0) < 0 or (stop is not None and int(stop) < 0):
-            raise InputError(f"{path}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
-        self.indices = range(self.n_sweeps)[slice(int(start or 0), None if stop is None else int(stop), int(step))]
+        self.indices = range(self.n_sweeps)[scan_selection(path, start, stop, step)]
         if not self.pose_path.exists():
             if pose_path is not None:
                 raise InputError(f"{self.pose_path}: no such pose file (given with --poses for {path})")

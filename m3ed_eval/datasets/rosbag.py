@@ -24,7 +24,7 @@ from .rosbag_io import (
 )
 from .rosbag_packets import PacketFramer
 from .rosbag_poses import load_extrinsic, read_pose_topic, read_tf
-from .scan import Scan
+from .scan import Scan, scan_selection
 
 __all__ = ["RosbagDataset", "convert_bag"]
 
@@ -79,9 +79,8 @@ class RosbagDataset:
         self.path = Path(path)
         if unknown:
             raise InputError(f"{self.path}: option(s) {', '.join(sorted(unknown))} do not apply to ROS bags")
-        if step is None or int(step) < 1 or int(start or 0) < 0 or (stop is not None and int(stop) < 0):
-            raise InputError(f"{self.path}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
-        self.start, self.stop, self.step = int(start or 0), None if stop is None else int(stop), int(step)
+        selection = scan_selection(self.path, start, stop, step)
+        self.start, self.stop, self.step = selection.start, selection.stop, selection.step
         self.deskew = bool(deskew)
         self.name = self.path.stem if self.path.is_file() else self.path.name
         self.skipped: dict[str, int] = {}

@@ -9,6 +9,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numba import njit
 
+from ..errors import InputError
+
+
+def scan_selection(source, start, stop, step) -> slice:
+    """The start/stop/step scan selection of a reader as a slice; InputError naming `source`."""
+    if step is None or int(step) < 1 or int(start or 0) < 0 or (stop is not None and int(stop) < 0):
+        raise InputError(f"{source}: scan selection needs start >= 0, stop >= 0 and step >= 1 (got {start}, {stop}, {step})")
+    return slice(int(start or 0), None if stop is None else int(stop), int(step))
+
 
 @njit(cache=True)
 def _valid_rays_world(xyz, valid, poses, points_out, origins_out):
