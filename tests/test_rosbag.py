@@ -751,3 +751,31 @@ def test_convert_rejects_pointcloud2(tmp_path, capsys):
     code, err = run_cli(["convert", str(path), str(tmp_path / "x")], capsys)
     assert_one_line_error(code, err, "PointCloud2", "only Ouster packet bags convert")
     assert not list(tmp_path.glob("x*"))
+
+
+def test_run_on_a_packet_bag_scores_as_on_the_hdf5_file(tmp_path, synth_seqs, capsys):
+    import csv
+
+    seq = synth_seqs["LEGACY"]
+    bag = write_packet_bag(bag_path(tmp_path, "ros1"), "ros1", seq, "LEGACY", "ouster_ros/msg/PacketMsg", "odometry")
+    options = ["--noise", "none,impulse", "--rays", "64", "--max-range", "20"]
+    outs = {}
+    for name, source in (("bag", bag), ("h5", seq["data"])):
+        outs[name] = tmp_path / f"out_{name}"
+        code, err = run_cli(["-q", "run", str(source), "--out", str(outs[name]), *options], capsys)
+        assert code == 0, err
+
+    def rows(name, table):
+        with open(outs[name] / table, newline="") as f:
+            return list(csv.DictReader(f))
+
+    for table, skip in (("steps.csv", set()), ("summary.csv", {"dataset"})):
+        got, want = rows("bag", table), rows("h5", table)
+        assert len(got) == len(want) > 0
+        for a, b in zip(got, want):
+            assert a.keys() == b.keys()
+            for key in a.keys() - skip:
+                try:
+                    assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-9, abs=1e-9), (table, key)
+                except ValueError:  # text columns (noise, learner, gain unit, blanks) must match exactly
+                    assert a[key] == b[key], (table, key)
