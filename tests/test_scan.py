@@ -77,3 +77,15 @@ def test_scan_selection_is_a_slice_and_bad_values_name_the_source():
     for bad in ((-1, None, 1), (0, -2, 1), (0, None, 0), (0, None, None)):
         with pytest.raises(InputError, match="^seq_data.h5: scan selection"):
             scan_selection("seq_data.h5", *bad)
+
+
+def test_fill_column_times_interpolates_only_missing_columns_and_span_rounds_outward():
+    from m3ed_eval.datasets.scan import fill_column_times, time_span_us
+
+    t = np.array([10.0, 0.0, 30.0, 40.0, 0.0, 0.0, 70.0])
+    ok = np.array([True, False, True, True, False, False, True])
+    np.testing.assert_array_equal(fill_column_times(t, ok), [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0])
+    full = np.arange(5.0)
+    assert fill_column_times(full, np.ones(5, bool)) is full
+    assert time_span_us(np.array([1000.25, 1500.0, 1999.5])) == (1000, 2000)
+    assert time_span_us(np.array([7.0, 9.0])) == (7, 9)

@@ -13,7 +13,7 @@ import numpy as np
 from ..errors import InputError
 from .ouster import SensorInfo, decode_sweep, parse_metadata, xyz_lut
 from .poses import PoseTable, column_poses
-from .scan import Scan, scan_selection
+from .scan import Scan, fill_column_times, scan_selection
 
 __all__ = ["M3EDDataset", "M3EDWriter", "write_pose_file", "pose_path_for", "read_pose_table"]
 
@@ -194,10 +194,7 @@ class M3EDDataset:
         )
         if not on_clock:
             return ramp
-        if ok.all():
-            return t
-        cols = np.arange(w)
-        return np.interp(cols, cols[ok], tv)
+        return fill_column_times(t, ok)
 
     def __iter__(self):
         self.skipped = {}

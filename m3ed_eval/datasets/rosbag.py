@@ -3,7 +3,6 @@ Odometry, PoseStamped or TF (poses read first, LiDAR streamed); and packet bags 
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ from .rosbag_io import (
 )
 from .rosbag_packets import PacketFramer
 from .rosbag_poses import load_extrinsic, read_pose_topic, read_tf
-from .scan import Scan, scan_selection
+from .scan import Scan, fill_column_times, scan_selection, time_span_us
 
 __all__ = ["RosbagDataset", "convert_bag"]
 
@@ -333,10 +332,9 @@ class RosbagDataset:
                 tv = np.nonzero(ok)[0] * (period_us / self.info.w)
             tv = tv - tv.min() + bag_t_us
             self.clock = "bag receive time (packet timestamps are on another clock)"
-        if ok.all():
-            return tv
-        cols = np.arange(self.info.w)
-        return np.interp(cols, cols[ok], tv)
+        full = np.zeros(self.info.w)
+        full[ok] = tv
+        return fill_column_times(full, ok)
 
     def __iter__(self):
         self.skipped = {}
@@ -385,8 +383,7 @@ class RosbagDataset:
 
     def _posed_scan(self, k, xyz, range_m, valid, column_ts_us, direction, offset, extra) -> Scan | None:
         """A Scan with per-column poses, or None (counted) when its time leaves the pose table."""
-        ts_start_us = int(math.floor(float(column_ts_us.min())))
-        ts_end_us = int(math.ceil(float(column_ts_us.max())))
+        ts_start_us, ts_end_us = time_span_us(column_ts_us)
         poses_per_column = column_poses(self.poses, column_ts_us, ts_end_us, self.deskew)
         if poses_per_column is None:
             self._skip("outside_pose_table")
@@ -447,8 +444,7 @@ def convert_bag(bag_path, out_prefix, quiet: bool = True, **options) -> dict:
                 if column_ts_us is None:  # no valid column: kept as M3ED does, at the previous end
                     t0 = t1 = last_end_us
                 else:
-                    t0 = int(math.floor(float(column_ts_us.min())))
-                    t1 = int(math.ceil(float(column_ts_us.max())))
+                    t0, t1 = time_span_us(column_ts_us)
                 if first_start_us is None and column_ts_us is not None:
                     first_start_us = t0
                 writer.write_sweep(packets, t0, t1)

@@ -4,12 +4,26 @@ Readers (m3ed, rosbag) build Scans; the pipeline only ever sees this interface.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numba import njit
 
 from ..errors import InputError
+
+
+def fill_column_times(column_ts_us: np.ndarray, column_valid: np.ndarray) -> np.ndarray:
+    """Column times (w,) with the columns that never arrived interpolated from the valid ones."""
+    if column_valid.all():
+        return column_ts_us
+    cols = np.arange(len(column_valid))
+    return np.interp(cols, cols[column_valid], column_ts_us[column_valid])
+
+
+def time_span_us(column_ts_us: np.ndarray) -> tuple[int, int]:
+    """(ts_start_us, ts_end_us) of a sweep: floor of its first and ceiling of its last column time."""
+    return int(math.floor(float(column_ts_us.min()))), int(math.ceil(float(column_ts_us.max())))
 
 
 def scan_selection(source, start, stop, step) -> slice:
