@@ -4,14 +4,7 @@ Replays recorded drives (M3ED first), builds an occupancy map and scores gain es
 The Python API (docs/api.md): `evaluate`, `load_run` and `RunResult`, loaded when first used.
 """
 
-import os
 from importlib.metadata import PackageNotFoundError, version
-
-# numba's OpenMP threads otherwise spin on their core after every parallel kernel, waiting for the
-# next one: with a few kernels a scan and serial work between them that spinning was ~20% of a
-# run's CPU, taken from the reader and the other passes. Read when numba starts its threads; a
-# value the user set is kept.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 try:
     __version__ = version("apgame-eval")

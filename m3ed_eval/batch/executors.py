@@ -85,14 +85,14 @@ def _process_pool(jobs, n_jobs, scheduler):
 _STOP_EVENT = None  # in a pool worker: set by the batch process after Ctrl-C
 
 
-def _init_worker(stop_event, numba_threads: int) -> None:
+def _init_worker(stop_event, cores: int) -> None:
     global _STOP_EVENT
     _STOP_EVENT = stop_event
-    # The map's kernels use every core; n workers share them instead of oversubscribing.
-    # Results do not depend on the thread count (the walk's ray groups are fixed).
-    import numba
+    # The map's kernels use every core; n workers share them instead of oversubscribing (the
+    # passes of a job split the worker's share). Results do not depend on the thread count.
+    from .. import kernel_threads
 
-    numba.set_num_threads(max(1, min(numba_threads, numba.config.NUMBA_NUM_THREADS)))
+    kernel_threads.set_cores(min(cores, kernel_threads.cores()))
 
 
 def _pool_job(job: Job) -> dict:

@@ -4,7 +4,7 @@ The probe's V_j and entropies are recorded CSR-style by gain_rays and re-read by
 """
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from m3ed_eval.formulas import EXTRA_FORMULAS
 from m3ed_eval.mapping.bundles import GainOut, RayRecord
@@ -147,16 +147,17 @@ def gain_rays(origins, dirs, geometry, arrays, model, out, record):
     return pos
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def gain_rays_parallel(origins, dirs, geometry, arrays, model, out, record, span, used):
-    """gain_rays on len(used) fixed contiguous chunks of the rays in parallel.
+@njit(cache=True, nogil=True)
+def gain_rays_chunks(origins, dirs, geometry, arrays, model, out, record, span, used, first, last):
+    """gain_rays on chunks first..last-1 of len(used) fixed contiguous chunks of the rays (one
+    worker's run of them: kernel_threads.split runs the workers side by side).
 
     Chunk c records from record.*[first_c * span] on and writes its offsets (relative to its
     own records) to record.offsets[first_c + c : last_c + c + 1]; used[c] gets its record count.
     """
     k = dirs.shape[0]
     n_chunks = used.shape[0]
-    for c in prange(n_chunks):
+    for c in range(first, last):
         a = k * c // n_chunks
         b = k * (c + 1) // n_chunks
         r0 = a * span if record.on else 0
@@ -210,13 +211,13 @@ def realized_from_record(record, arrays, touch, model, out, cache_l, cache_h):
         out[j] = s
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def realized_from_record_parallel(record, arrays, touch, model, out, cache_l, cache_h):
-    """realized_from_record on fixed contiguous chunks of the rays (one memo row each) in
-    parallel; each r*_j is summed in the same order as serially."""
+@njit(cache=True, nogil=True)
+def realized_from_record_chunks(record, arrays, touch, model, out, cache_l, cache_h, first, last):
+    """realized_from_record on chunks first..last-1 of the fixed contiguous chunks of the rays
+    (one memo row each; one worker's run of them); each r*_j is summed in the same order as serially."""
     k = out.shape[0]
     n_chunks = cache_l.shape[0]
-    for c in prange(n_chunks):
+    for c in range(first, last):
         a = k * c // n_chunks
         b = k * (c + 1) // n_chunks
         chunk_record = RayRecord(record.on, record.block, record.local, record.h, record.offsets[a : b + 1])

@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from m3ed_eval import kernel_threads
 from m3ed_eval.errors import InputError
 from m3ed_eval.formulas import EXTRA_FORMULAS, FORMULAS, FSMI
 from m3ed_eval.limits import grid_budget_bytes, record_span
@@ -37,6 +37,19 @@ from m3ed_eval.mapping.pool import BlockPool, WalkGrids
 PARALLEL_CHUNKS = 16
 PARALLEL_MIN_RAYS = 4096  # below this one worker walks: faster than starting threads
 PARALLEL_MIN_GAIN_RAYS = 256
+
+
+def _workers(n_items: int, min_items: int) -> int:
+    """How many workers split a kernel's chunks: the calling thread's share, one below min_items."""
+    return min(kernel_threads.kernel_threads(), PARALLEL_CHUNKS) if n_items >= min_items else 1
+
+
+def _split_chunks(kernel, args, workers):
+    """kernel(*args, first, last) for each worker's run of the PARALLEL_CHUNKS chunks, side by side;
+    their results in worker order."""
+    return kernel_threads.split(
+        lambda w: kernel(*args, *kernel_threads.chunk_range(PARALLEL_CHUNKS, w, workers)), workers
+    )
 
 
 def logodds(p: float) -> np.float32:
@@ -405,8 +418,11 @@ class OccupancyMap:
         p = self._pool
         n_blocks = updates.stamped_blocks(p.block_stamp, p.n_blocks, sid, p.scan_blocks)
         update_args = (p.scan_sets(sid, unsigned=True), p.arrays(), self._model)
-        if ray_counts["rays"] >= PARALLEL_MIN_RAYS and numba.get_num_threads() > 1:
-            updates.apply_updates_parallel(p.scan_blocks, n_blocks, *update_args, self._chunk_totals)
+        workers = _workers(ray_counts["rays"], PARALLEL_MIN_RAYS)
+        if workers > 1:
+            _split_chunks(
+                updates.apply_updates_chunks, (p.scan_blocks, n_blocks, *update_args, self._chunk_totals), workers
+            )
             totals = self._chunk_totals.sum(axis=0)
         else:
             self._chunk_totals[0] = 0
@@ -468,9 +484,7 @@ class OccupancyMap:
         ids = np.empty(sector.shape[0], dtype=np.int64)
         n_jobs = touched.order_by_sector(sector, ids)
         jobs = Jobs(ids[:n_jobs], np.arange(PARALLEL_CHUNKS + 1, dtype=np.int64) * n_jobs // PARALLEL_CHUNKS)
-        workers = 1
-        if sector.shape[0] >= PARALLEL_MIN_RAYS:
-            workers = min(numba.get_num_threads(), PARALLEL_CHUNKS)
+        workers = _workers(sector.shape[0], PARALLEL_MIN_RAYS)
         grids = self._grids
         grid_lo, grid_n = grids.prepare(workers, classified.box)
         all_grids = WorkerGrid(grid_lo, grid_n, grids.meta, grids.touched, grids.visited)
@@ -481,11 +495,13 @@ class OccupancyMap:
             np.empty((n_jobs, touched.DEFER_FLOATS), dtype=np.float64),
             np.zeros(PARALLEL_CHUNKS, dtype=np.int64),
         )
-        if workers > 1:
-            touched.walk_chunks_parallel(walk, jobs, arrays, sets, all_grids, n_cells, deferred)
-        else:
-            grid = WorkerGrid(grid_lo, grid_n, grids.meta[0], grids.touched[0], grids.visited[0])
-            n_cells[0] = touched.walk_chunks(walk, jobs, 0, PARALLEL_CHUNKS, arrays, sets, grid, deferred)
+
+        def walk_share(w):
+            grid = WorkerGrid(grid_lo, grid_n, grids.meta[w], grids.touched[w], grids.visited[w])
+            first, last = kernel_threads.chunk_range(PARALLEL_CHUNKS, w, workers)
+            n_cells[w] = touched.walk_chunks(walk, jobs, first, last, arrays, sets, grid, deferred)
+
+        kernel_threads.split(walk_share, workers)
         return jobs, all_grids, n_cells, deferred
 
     # ---- queries -------------------------------------------------------------------------
@@ -529,12 +545,14 @@ class OccupancyMap:
         rec_block, rec_local, rec_h = self._record_scratch(k * span if record else 1)
         arrays = self._pool.arrays()
         out = GainOut(expected, counts, extra)
-        if k >= PARALLEL_MIN_GAIN_RAYS and numba.get_num_threads() > 1:
+        workers = _workers(k, PARALLEL_MIN_GAIN_RAYS)
+        if workers > 1:
             c = PARALLEL_CHUNKS
             raw = np.empty(k + c, dtype=np.int64)
             used = np.zeros(c, dtype=np.int64)
             scratch = RayRecord(record, rec_block, rec_local, rec_h, raw)
-            gains.gain_rays_parallel(o, d, self._geometry, arrays, self._model, out, scratch, span, used)
+            args = (o, d, self._geometry, arrays, self._model, out, scratch, span, used)
+            _split_chunks(gains.gain_rays_chunks, args, workers)
             if not record:
                 return expected, counts, _formula_columns(extra, wanted)
             parts_off, parts = [np.zeros(1, dtype=np.int64)], []
@@ -596,8 +614,9 @@ class OccupancyMap:
         out = np.zeros(len(probe.voxel_counts), dtype=np.float64)
         record = RayRecord(True, probe.block_keys, probe.local, probe.h_before, probe.offsets)
         args = (record, self._pool.arrays(), touch_arrays, self._model, out)
-        if len(out) >= PARALLEL_MIN_GAIN_RAYS and numba.get_num_threads() > 1:
-            gains.realized_from_record_parallel(*args, *self._entropy_cache)
+        workers = _workers(len(out), PARALLEL_MIN_GAIN_RAYS)
+        if workers > 1:
+            _split_chunks(gains.realized_from_record_chunks, (*args, *self._entropy_cache), workers)
         else:
             gains.realized_from_record(*args, self._entropy_cache[0][0], self._entropy_cache[1][0])
         return out

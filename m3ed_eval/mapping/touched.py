@@ -4,9 +4,9 @@ The results are per-block 512-bit sets (walked in fixed chunks on dense grids, m
 """
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
-from m3ed_eval.mapping.bundles import Deferred, WorkerGrid
+from m3ed_eval.mapping.bundles import Deferred
 from m3ed_eval.mapping.keys import (
     BLOCK_MASK,
     BLOCK_SHIFT,
@@ -349,7 +349,9 @@ def walk_rays_grid(walk, ray_ids, job_base, arrays, sets, grid, n_cells, deferre
 
 @njit(cache=True, nogil=True)
 def walk_chunks(walk, jobs, first, last, arrays, sets, grid, deferred):
-    """Chunks first..last-1 of the jobs on one worker's grid, one after the other.
+    """Chunks first..last-1 of the jobs on one worker's grid, one after the other (kernel_threads.split
+    runs the workers side by side: the chunks are fixed by the data and every output is per chunk or an
+    order-free union, so results never depend on the workers).
 
     Chunk c's deferred rays go to the same range of deferred as its jobs (deferred.counts[c]
     of them). Returns the worker's cells visited.
@@ -362,20 +364,6 @@ def walk_chunks(walk, jobs, first, last, arrays, sets, grid, deferred):
             walk, jobs.ids[a:b], a, arrays, sets, grid, n_cells, chunk_deferred
         )
     return n_cells
-
-
-@njit(cache=True, nogil=True, parallel=True)
-def walk_chunks_parallel(walk, jobs, arrays, sets, grids, n_cells, deferred):
-    """walk_chunks in parallel: worker w (of n_cells.shape[0], one grid row each) takes the
-    contiguous chunks [C w / W, C (w + 1) / W). The chunks are fixed by the data and every
-    output is per chunk or an order-free union, so results never depend on the workers."""
-    n_chunks = jobs.chunk_start.shape[0] - 1
-    n_workers = n_cells.shape[0]
-    for w in prange(n_workers):
-        grid = WorkerGrid(grids.lo, grids.n, grids.meta[w], grids.bits[w], grids.cells[w])
-        first = n_chunks * w // n_workers
-        last = n_chunks * (w + 1) // n_workers
-        n_cells[w] = walk_chunks(walk, jobs, first, last, arrays, sets, grid, deferred)
 
 
 @njit(cache=True, nogil=True)

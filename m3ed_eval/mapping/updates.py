@@ -4,7 +4,7 @@ Running totals (known, occupied, entropy units) are kept as integers so any orde
 """
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from numba.cpython.unsafe.numbers import trailing_zeros
 
 from m3ed_eval.mapping.entropy import ENTROPY_CACHE, entropy_bits, entropy_fixed, memo_index, probability_of, updated
@@ -84,12 +84,12 @@ def apply_updates(blocks, first, last, sets, arrays, model, totals):
     totals[4] += n_hit
 
 
-@njit(cache=True, nogil=True, parallel=True)
-def apply_updates_parallel(blocks, n_blocks, sets, arrays, model, chunk_totals):
-    """apply_updates on fixed chunks of the blocks (one row of chunk_totals each) in
-    parallel; the chunks hold disjoint voxels."""
+@njit(cache=True, nogil=True)
+def apply_updates_chunks(blocks, n_blocks, sets, arrays, model, chunk_totals, first, last):
+    """apply_updates on chunks first..last-1 of the fixed chunks of the blocks (one row of
+    chunk_totals each; one worker's run of them); the chunks hold disjoint voxels."""
     n_chunks = chunk_totals.shape[0]
-    for c in prange(n_chunks):
+    for c in range(first, last):
         chunk_totals[c, :] = 0
         first = n_blocks * c // n_chunks
         last = n_blocks * (c + 1) // n_chunks

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
 
+from .. import kernel_threads
+
 # False: no pass walks ahead (the run as before the overlap; tests and benchmarks compare the two)
 WALK_AHEAD = True
 
@@ -22,14 +24,14 @@ class AheadWalk:
         self._executor: ThreadPoolExecutor | None = None
         self._walks: dict[int, Future] = {}  # scan index -> its walk, running, queued or done
 
-    def start(self, index: int, prepare, numba_threads: int) -> None:
+    def start(self, index: int, prepare, threads: int) -> None:
         """Walk scan `index` (prepare(): its ScanTouch) on the background thread unless it is walked
-        already; the walk uses `numba_threads` threads, the pass's own share of the cores."""
+        already; the walk's kernels split over `threads` threads, the pass's own share of the cores."""
         if index in self._walks:
             return
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"walk-{self.name}")
-        self._walks[index] = self._executor.submit(_walk, prepare, numba_threads)
+        self._walks[index] = self._executor.submit(_walk, prepare, threads)
 
     def take(self, index: int):
         """The touch of scan `index` once its walk is done (its error raised here), or None when the
@@ -53,8 +55,6 @@ class AheadWalk:
             self._executor = None
 
 
-def _walk(prepare, numba_threads: int):
-    import numba
-
-    numba.set_num_threads(numba_threads)  # thread-local: the pass's share, not numba's default
+def _walk(prepare, threads: int):
+    kernel_threads.set_kernel_threads(threads)  # thread-local: the pass's share, not the process's
     return prepare()

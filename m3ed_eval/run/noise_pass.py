@@ -8,9 +8,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
+from .. import kernel_threads
 from ..choices import ChoiceSums, oracle_pick, random_pick, score_choice
 from ..config import RunConfig
 from ..context import ScanContext
@@ -233,7 +233,7 @@ class NoisePass:
             return
         scan = ahead[0][0]
         prepare = lambda: self.map.prepare_scan(*self._rays_world(scan), **self._no_return_kwargs(scan))  # noqa: E731
-        self.ahead.start(scan.index, prepare, numba.get_num_threads())
+        self.ahead.start(scan.index, prepare, kernel_threads.kernel_threads())
 
     def end_walks(self) -> None:
         """No walk ahead runs from here on (the pass ended, failed or was stopped)."""

@@ -64,7 +64,8 @@ def test_discretized_map_walks_fewer_rays_and_differs_from_the_plain_one():
 
 DISCRETIZED_CHILD = """
 import hashlib, json, sys
-import numba, numpy as np
+import numpy as np
+from m3ed_eval import kernel_threads
 from m3ed_eval.mapping import OccupancyMap
 m = OccupancyMap(resolution=0.2, max_range=12.0, discretize=True)
 rng = np.random.default_rng(11)
@@ -75,7 +76,7 @@ for s in range(3):
 p, h = m._pool, hashlib.sha256()
 for a in (p.block_keys[: p.n_blocks], p.log_odds[: p.n_blocks], p.known[: p.n_blocks]):
     h.update(np.ascontiguousarray(a).tobytes())
-json.dump({"threads": numba.get_num_threads(), "rays": rays, "blocks": h.hexdigest()}, sys.stdout)
+json.dump({"threads": kernel_threads.kernel_threads(), "rays": rays, "blocks": h.hexdigest()}, sys.stdout)
 """
 
 

@@ -239,13 +239,13 @@ def test_a_touch_from_another_map_is_refused():
 
 CHILD = r"""
 import copy, json, sys
-import numba
+from m3ed_eval import kernel_threads
 import numpy as np
 from m3ed_eval.mapping import OccupancyMap
 
 rng = np.random.default_rng(4)
 m = OccupancyMap(resolution=0.2, max_range=12.0, initial_blocks=16, no_return_free=True)
-out = {"threads": numba.get_num_threads(), "steps": [], "exact": []}
+out = {"threads": kernel_threads.kernel_threads(), "steps": [], "exact": []}
 scans = []
 for s in range(4):
     origin = np.array([1.3 * s, 0.4 * s, 1.5])

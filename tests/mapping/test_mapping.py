@@ -692,13 +692,13 @@ def test_export_ply_never_writes_through_a_symbolic_link(tmp_path):
 
 CHILD = r"""
 import json, sys
-import numba
+from m3ed_eval import kernel_threads
 import numpy as np
 from m3ed_eval.mapping import OccupancyMap
 
 rng = np.random.default_rng(4)
 m = OccupancyMap(resolution=0.2, max_range=12.0, initial_blocks=16)
-out = {"threads": numba.get_num_threads(), "steps": []}
+out = {"threads": kernel_threads.kernel_threads(), "steps": []}
 for s in range(3):
     origin = np.array([1.3 * s, 0.4 * s, 1.5])
     # enough rays and gain rays for every parallel path (walk, updates, gains)

@@ -1,0 +1,72 @@
+"""The threads the map's kernels run on: a kernel's fixed chunks split over Python threads.
+
+The kernels release the GIL (nogil), so plain threads run them side by side; numba's own thread
+pool (parallel=True) is never started, which saves its compile time and works on any threading layer.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor, wait
+
+_local = threading.local()  # .threads: the calling thread's share of the cores
+_lock = threading.Lock()
+_cores: int | None = None  # the process's cores, when set (a batch worker's share)
+_pool: ThreadPoolExecutor | None = None
+
+
+def cores() -> int:
+    """The cores this process's kernels may use: NUMBA_NUM_THREADS (by default the CPUs the
+    process may run on), or what set_cores() gave."""
+    if _cores is not None:
+        return _cores
+    import numba
+
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+
+
+def set_cores(n: int) -> None:
+    """This process's cores from now on (a batch worker's share of the machine)."""
+    global _cores
+    _cores = max(1, int(n))
+
+
+def kernel_threads() -> int:
+    """How many threads the calling thread's kernels split over (set_kernel_threads, else cores())."""
+    return min(getattr(_local, "threads", None) or cores(), cores())
+
+
+def set_kernel_threads(n: int) -> None:
+    """The calling thread's share of the cores (thread-local: a noise pass's share)."""
+    _local.threads = max(1, int(n))
+
+
+def chunk_range(n_chunks: int, worker: int, workers: int) -> tuple[int, int]:
+    """Worker `worker`'s contiguous run [first, last) of n_chunks fixed chunks."""
+    return n_chunks * worker // workers, n_chunks * (worker + 1) // workers
+
+
+def split(task, workers: int) -> list:
+    """task(w) for w in range(workers) side by side, w = 0 on the calling thread and the others on
+    the process's kernel threads; their results in w order once every one has returned.
+
+    An error is raised only after all have returned: no task still writes into shared arrays then.
+    """
+    if workers <= 1:
+        return [task(0)]
+    pool = _executor()
+    futures = [pool.submit(task, w) for w in range(1, workers)]
+    try:
+        first = task(0)
+    finally:
+        wait(futures)
+    return [first] + [f.result() for f in futures]
+
+
+def _executor() -> ThreadPoolExecutor:
+    global _pool
+    with _lock:
+        if _pool is None:
+            # every caller runs one share itself: cores() threads serve any mix of callers
+            _pool = ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="kernel")
+        return _pool
