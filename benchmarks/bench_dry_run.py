@@ -39,14 +39,13 @@ def main():
     ap.add_argument("--max-range", type=float, default=50.0)
     args = ap.parse_args()
     sweeps = make_sweeps(args.scans, args.columns, args.beams)
-    import numba
-
+    from m3ed_eval.kernel_threads import kernel_threads
     from m3ed_eval.mapping import OccupancyMap
 
     cold_s = warm_up(sweeps[0], args.rays, args.resolution, args.max_range)
     print(
         f"{args.scans} synthetic {args.columns}x{args.beams} town sweeps, res {args.resolution} m, max range "
-        f"{args.max_range} m, {args.rays} probe rays; numba threads {numba.get_num_threads()}\n"
+        f"{args.max_range} m, {args.rays} probe rays; kernel threads {kernel_threads()}\n"
         f"cold start of both paths (JIT compile or cache load, one sweep): {cold_s:.2f} s "
         "(NUMBA_CACHE_DIR=$(mktemp -d) for a fresh compile)"
     )

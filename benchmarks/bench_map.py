@@ -106,12 +106,12 @@ def main():
     sweeps = make_sweeps(args.scans, args.columns, args.beams)
     t_gen = time.perf_counter() - t0
     n_pts = np.mean([len(p) for _, p, _ in sweeps])
-    import numba
+    from m3ed_eval.kernel_threads import kernel_threads
 
     print(
         f"{args.scans} synthetic {args.columns}x{args.beams} sweeps (town scene), "
         f"{n_pts:.0f} returns/sweep, res {args.resolution} m, max range {args.max_range} m "
-        f"(generated in {t_gen:.1f} s); numba threads {numba.get_num_threads()} "
+        f"(generated in {t_gen:.1f} s); kernel threads {kernel_threads()} "
         "(set NUMBA_NUM_THREADS to change)"
     )
 
@@ -164,7 +164,7 @@ def main():
     peak_ours = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak memory so far (ru_maxrss, incl. the {len(sweeps)} sweeps held in memory): {peak_ours:.0f} MiB")
 
-    interleaved_integrations(sweeps, args.resolution, args.max_range, numba.get_num_threads())
+    interleaved_integrations(sweeps, args.resolution, args.max_range, kernel_threads())
 
     import octomap
 

@@ -1,4 +1,4 @@
-"""The note `run` prints once when numba has to compile the kernels (about 10 s, first run only).
+"""The note `run` prints once when numba has to compile the kernels (about 15 s, first run only).
 
 numba's cache=True keeps compiled kernels on disk: one index file
 (<module>.<function>-<line>.py<XY>.nbi) per function, in the package's __pycache__ folders or
@@ -12,7 +12,7 @@ import contextlib
 import pickle
 import sys
 
-COMPILING_NOTE = "apgame-eval: compiling the numba kernels once (about 10 s); later runs start at once"
+COMPILING_NOTE = "apgame-eval: compiling the numba kernels once (about 15 s); later runs start at once"
 
 _noted = False  # once per process, however many runs it makes
 

@@ -13,6 +13,7 @@ _local = threading.local()  # .threads: the calling thread's share of the cores
 _lock = threading.Lock()
 _cores: int | None = None  # the process's cores, when set (a batch worker's share)
 _pool: ThreadPoolExecutor | None = None
+MAX_POOL_THREADS = 64
 
 
 def cores() -> int:
@@ -67,6 +68,6 @@ def _executor() -> ThreadPoolExecutor:
     global _pool
     with _lock:
         if _pool is None:
-            # every caller runs one share itself: cores() threads serve any mix of callers
-            _pool = ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="kernel")
+            # threads are made on demand; the callers' shares keep the busy ones within the cores
+            _pool = ThreadPoolExecutor(max_workers=MAX_POOL_THREADS, thread_name_prefix="kernel")
         return _pool

@@ -1,5 +1,5 @@
-"""Runs a test's script in a child interpreter per numba thread count (numba fixes its thread pool at
-import), and the digest the child scripts print so that the parent can compare their states.
+"""Runs a test's script in a child interpreter per numba thread count (NUMBA_NUM_THREADS is read when
+numba is imported), and the digest the child scripts print so that the parent can compare their states.
 """
 
 import functools

@@ -389,7 +389,7 @@ def test_run_config_of_a_runs_config_json_repeats_it_byte_for_byte(make_synth, t
 # first, so that numba compiles there whatever the package's __pycache__ holds.
 
 
-NOTE = "apgame-eval: compiling the numba kernels once (about 10 s); later runs start at once"
+NOTE = "apgame-eval: compiling the numba kernels once (about 15 s); later runs start at once"
 
 
 def apgame_eval(args, cache_dir):

@@ -233,7 +233,7 @@ def test_a_touch_from_another_map_is_refused():
 
 
 # ---------------------------------------------------------------------------- threads
-# Each thread count runs in its own interpreter (numba fixes the pool size at import); the child
+# Each thread count runs in its own interpreter (NUMBA_NUM_THREADS is read when numba is imported); the child
 # prints digests of every touch, every dry-run gain and the final map, and whether each dry run
 # equalled integrating a copy.
 

@@ -685,7 +685,7 @@ def test_export_ply_never_writes_through_a_symbolic_link(tmp_path):
 # ---------------------------------------------------------------------------- threads
 # The map step gives bit-identical state and gains whatever NUMBA_NUM_THREADS is (1, 2, 4, 16).
 #
-# Each thread count runs in its own interpreter (numba fixes the pool size at import); the
+# Each thread count runs in its own interpreter (NUMBA_NUM_THREADS is read when numba is imported); the
 # child prints digests of the map's block arrays in slot order, the running totals and every
 # per-ray gain, and the parent compares them across thread counts.
 
