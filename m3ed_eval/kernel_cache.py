@@ -1,4 +1,4 @@
-"""The note `run` prints once when numba has to compile the kernels (about 15 s, first run only).
+"""The note `run` prints once when numba has to compile the kernels (10-20 s, first run only).
 
 numba's cache=True keeps compiled kernels on disk: one index file
 (<module>.<function>-<line>.py<XY>.nbi) per function, in the package's __pycache__ folders or
@@ -12,23 +12,24 @@ import contextlib
 import pickle
 import sys
 
-COMPILING_NOTE = "apgame-eval: compiling the numba kernels once (about 15 s); later runs start at once"
+COMPILING_NOTE = "apgame-eval: compiling the numba kernels once (10-20 s); later runs start at once"
 
 _noted = False  # once per process, however many runs it makes
 
 
 def kernels_cached() -> bool:
-    """True when the cache holds the voxel walk for this source, numba and Python version.
+    """True when the cache holds the realized-gain kernel for this source, numba and Python version.
 
-    Every map update and gain ray goes through `walk_start`, so it is compiled whenever the
-    kernels are; reading its index compiles nothing. numba's index reader is internal: should
-    it or the kernel's name change, the answer is True (no note) rather than a failed run or a
-    note on every run (test_kernel_cache then fails).
+    Every run's first step ends with it, after the map's other kernels, and so does the compile
+    helper (compile_helper): a helper or a run stopped part-way leaves it uncompiled, so the next run
+    says it compiles and starts a helper again. Reading its index compiles nothing. numba's index
+    reader is internal: should it or the kernel's name change, the answer is True (no note, no
+    helper) rather than a failed run or a note on every run (test_cli_run then fails).
     """
     try:
-        from .mapping.walk import walk_start
+        from .mapping.gains import realized_from_record
 
-        return bool(walk_start._cache._cache_file._load_index())
+        return bool(realized_from_record._cache._cache_file._load_index())
     except (ImportError, AttributeError):
         return True
     except (OSError, EOFError, ValueError, pickle.UnpicklingError):  # an unreadable index: numba recompiles

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import compile_helper
 from .checkpoint import (
     CHECKPOINT_FILE,
     Checkpoint,
@@ -31,7 +32,14 @@ from .outputs.read import RunResult
 from .outputs.write import check_writable
 from .progress import progress
 from .run import NoisePass, Prefetcher, RunOutputs, ScanStream, config_document, describe_skips, signals_deferred
-from .run.workers import PassWorker, raise_worker_error, runs_concurrently, start_workers, walks_ahead, worker_error
+from .run.workers import (
+    PassWorker,
+    raise_worker_error,
+    runs_concurrently,
+    start_workers,
+    walks_ahead,
+    worker_error,
+)
 
 __all__ = ["default_out_dir", "describe_skips", "memory_plan", "run_evaluation"]
 
@@ -101,18 +109,28 @@ def run_evaluation(
     scans (at the end of a planning window), once every pass has taken them; `resume` continues
     the run of the folder `out_dir` from there (InputError when it holds no checkpoint of this
     data and these options), with steps.csv and summary.csv as an uninterrupted run writes them.
-    A run that completes removes its checkpoint.
+    A run that completes removes its checkpoint. On an empty kernel cache a second process compiles
+    the map's update kernels meanwhile (compile_helper), ended with the run.
     """
-    from .datasets import open_dataset
-
     config = config.checked()
     if out_dir is None:
         _check_in_memory(config, resume)
+    concurrently = runs_concurrently(len(config.noise.noise), concurrent_passes)
+    # started before the data is opened: its compiling overlaps the packet decoder's
+    with compile_helper.helping(config, concurrently):
+        return _open_and_evaluate(
+            data_path, config, out_dir, quiet, warn, overwrite, command_line, concurrently, resume
+        )
+
+
+def _open_and_evaluate(data_path, config, out_dir, quiet, warn, overwrite, command_line, concurrently, resume):
+    """run_evaluation once its options are checked: the data opened, the folder claimed, the passes run."""
+    from .datasets import open_dataset
+
     flat = config.flat()
     ds = open_dataset(data_path, **config.dataset_options())
     for note in getattr(ds, "notes", ()):  # what the source cannot do (KITTI: no deskew; a cut capture), said once
         warn(note)
-    concurrently = runs_concurrently(len(config.noise.noise), concurrent_passes)
     plan = memory_plan(config, ds, concurrently)
     if out_dir is None:
         identity = RunIdentity(str(data_path), flat, [], provenance(command_line))

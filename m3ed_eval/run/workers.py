@@ -77,10 +77,16 @@ def walks_ahead(candidates: int, concurrent: bool) -> bool:
 
 def start_workers(passes: list[NoisePass], concurrent: bool, stop: threading.Event) -> list[PassWorker]:
     """A thread per pass sharing the cores (`concurrent`, from runs_concurrently), or one thread for all passes."""
-    cores = kernel_threads.cores()
+    threads = pass_threads(len(passes), concurrent)
     if not concurrent:
-        return [PassWorker(passes, cores, stop)]
-    return [PassWorker([p], max(1, cores // len(passes)), stop) for p in passes]
+        return [PassWorker(passes, threads, stop)]
+    return [PassWorker([p], threads, stop) for p in passes]
+
+
+def pass_threads(passes: int, concurrent: bool) -> int:
+    """The threads each pass's kernels split over: the cores, shared out among concurrent passes."""
+    cores = kernel_threads.cores()
+    return max(1, cores // passes) if concurrent else cores
 
 
 def worker_error(workers) -> BaseException | None:

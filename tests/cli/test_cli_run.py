@@ -389,7 +389,7 @@ def test_run_config_of_a_runs_config_json_repeats_it_byte_for_byte(make_synth, t
 # first, so that numba compiles there whatever the package's __pycache__ holds.
 
 
-NOTE = "apgame-eval: compiling the numba kernels once (about 15 s); later runs start at once"
+NOTE = "apgame-eval: compiling the numba kernels once (10-20 s); later runs start at once"
 
 
 def apgame_eval(args, cache_dir):
@@ -410,6 +410,6 @@ def test_first_run_notes_the_compile_once_and_later_runs_do_not(make_synth, tmp_
     first = apgame_eval([*run, "--out", tmp_path / "first"], cache)
     assert first.returncode == 0, first.stderr
     assert first.stderr.splitlines().count(NOTE) == 1 and first.stderr.count("compiling") == 1, first.stderr
-    assert list(cache.rglob("walk.walk_start-*.nbi")), "numba wrote no index for the voxel walk"
+    assert list(cache.rglob("gains.realized_from_record-*.nbi")), "numba wrote no index for the realized gain"
     second = apgame_eval([*run, "--out", tmp_path / "second"], cache)
     assert second.returncode == 0 and "compiling" not in second.stderr, second.stderr

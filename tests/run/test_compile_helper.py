@@ -1,0 +1,108 @@
+"""compile_helper: after the helper a run compiles none of the map's kernels; a run ends its helper.
+
+Each child process gets NUMBA_CACHE_DIR set to a folder of the test's own, empty at first, so that what
+it compiles does not depend on what the package's __pycache__ holds.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from cli_helpers import REPO, SAMPLE
+
+from m3ed_eval import compile_helper, kernel_cache
+from m3ed_eval.config import RunConfig
+
+# A run of the CLI in this process that lists, on its last stdout line, the numba kernels it compiled.
+RUN_LISTING_COMPILES = r"""
+import json, sys
+from numba.core import event
+compiled = []
+class Listener(event.Listener):
+    def on_start(self, e):
+        f = e.data["dispatcher"].py_func
+        compiled.append(f.__module__ + "." + f.__qualname__)
+    def on_end(self, e):
+        pass
+event.register("numba:compile", Listener())
+from m3ed_eval.cli import main
+try:
+    main(sys.argv[1:])
+except SystemExit as done:
+    assert not done.code, done.code
+print(json.dumps(sorted(set(compiled))))
+"""
+
+
+def _env(cache_dir, threads: int) -> dict:
+    return dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir), NUMBA_NUM_THREADS=str(threads), PYTHONPATH=str(REPO))
+
+
+@pytest.mark.parametrize(
+    ("noise", "concurrently"),
+    [(["none"], False), (["none", "gaussian", "impulse"], True)],
+    ids=["one pass walking ahead on 2 threads", "three concurrent passes on 1 thread each"],
+)
+def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, noise, concurrently):
+    config = RunConfig().replace(noise=noise).checked()
+    args = compile_helper.helper_args(config, concurrently)
+    env = _env(tmp_path / "cache", threads=2)
+    helper = subprocess.run([sys.executable, "-m", "m3ed_eval.compile_helper", *args], env=env, timeout=600)
+    assert helper.returncode == 0
+    run = ["-q", "run", str(SAMPLE), "--stop", "3", "--noise", ",".join(noise), "--out", str(tmp_path / "out")]
+    done = subprocess.run(
+        [sys.executable, "-c", RUN_LISTING_COMPILES, *run], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr
+    compiled = json.loads(done.stdout.splitlines()[-1])
+    assert compiled, "the run compiled nothing: the decoder at least is the run's own"
+    assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
+
+
+def test_helper_args_follow_the_map_options_and_the_passes_share():
+    config = RunConfig().replace(noise=["none"], no_return_free=True, discretize=True).checked()
+    threads, no_return_free, discretize, walk_ahead = compile_helper.helper_args(config, concurrently=False)
+    assert (no_return_free, discretize, walk_ahead) == ("1", "1", "1")
+    three = RunConfig().replace(noise=["none", "gaussian", "impulse"]).checked()
+    shared = compile_helper.helper_args(three, concurrently=True)
+    assert int(shared[0]) == max(1, int(threads) // 3) and shared[3] == "0"  # concurrent passes do not walk ahead
+
+
+def _helper_processes() -> list[int]:
+    """Pids of the compile helpers running now (any process whose command line runs the module)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                cmdline = open(f"/proc/{entry}/cmdline", "rb").read().split(b"\0")
+            except OSError:
+                continue
+            if b"m3ed_eval.compile_helper" in cmdline:
+                pids.append(int(entry))
+    return pids
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="lists processes through /proc")
+def test_a_run_on_an_empty_cache_starts_a_helper_and_ends_it(tmp_path, monkeypatch):
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))  # the helper's cache: empty
+    monkeypatch.setattr(kernel_cache, "kernels_cached", lambda: False)
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)
+    before = set(_helper_processes())
+    with compile_helper.helping(RunConfig().checked(), concurrently=True) as helper:
+        assert helper is not None and helper.poll() is None
+        assert helper.pid in set(_helper_processes()) - before
+        time.sleep(0.2)
+    assert helper.poll() is not None  # ended, not left to compile on after its run
+    assert helper.pid not in _helper_processes()
+
+
+def test_no_helper_on_one_core_or_a_filled_cache(monkeypatch):
+    monkeypatch.setattr(kernel_cache, "kernels_cached", lambda: False)
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 1)
+    assert compile_helper.start(RunConfig().checked(), concurrently=True) is None
+    monkeypatch.setattr(kernel_cache, "kernels_cached", lambda: True)
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)
+    assert compile_helper.start(RunConfig().checked(), concurrently=True) is None
