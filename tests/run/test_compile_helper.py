@@ -71,32 +71,17 @@ def test_helper_args_follow_the_map_options_and_the_passes_share():
     assert int(shared[0]) == max(1, int(threads) // 3) and shared[3] == "0"  # concurrent passes do not walk ahead
 
 
-def _helper_processes() -> list[int]:
-    """Pids of the compile helpers running now (any process whose command line runs the module)."""
-    pids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                cmdline = open(f"/proc/{entry}/cmdline", "rb").read().split(b"\0")
-            except OSError:
-                continue
-            if b"m3ed_eval.compile_helper" in cmdline:
-                pids.append(int(entry))
-    return pids
-
-
-@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="lists processes through /proc")
 def test_a_run_on_an_empty_cache_starts_a_helper_and_ends_it(tmp_path, monkeypatch):
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))  # the helper's cache: empty
     monkeypatch.setattr(kernel_cache, "kernels_cached", lambda: False)
     monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)
-    before = set(_helper_processes())
     with compile_helper.helping(RunConfig().checked(), concurrently=True) as helper:
-        assert helper is not None and helper.poll() is None
-        assert helper.pid in set(_helper_processes()) - before
+        assert helper is not None and "m3ed_eval.compile_helper" in helper.args
         time.sleep(0.2)
-    assert helper.poll() is not None  # ended, not left to compile on after its run
-    assert helper.pid not in _helper_processes()
+        assert helper.poll() is None  # still compiling when the (short) run ends
+    assert helper.returncode is not None  # ended and reaped, not left to compile on after its run
+    if os.path.isdir("/proc/self"):
+        assert not os.path.exists(f"/proc/{helper.pid}")
 
 
 def test_no_helper_on_one_core_or_a_filled_cache(monkeypatch):
