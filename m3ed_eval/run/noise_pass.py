@@ -576,8 +576,10 @@ class NoisePass:
         self.end_walks()
         if self.cfg.output.export_map:
             self.map.export_ply(outputs.folder / f"map_{self.noise}.ply")
+        # only the tallies are needed from here on: the map's memory is freed before the extras'
+        # arrays are made, so that they do not add to the run's peak
+        self.map = None
         self.write_extras(outputs)
-        self.map = None  # only the tallies are needed from here on; free the map's memory
         for reference in [self.hindsight, *self.formula_hindsights.values(), *self.context_hindsights.values()]:
             if reference is not None:
                 reference.close()  # keeps ℓ* and the view errors, frees its records
