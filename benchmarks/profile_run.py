@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 _CLOCK = time.perf_counter
-_CPU = time.thread_time  # this thread's CPU: a kernel's other threads (numba's pool) are not in it
+_CPU = time.thread_time  # this thread's CPU: a kernel's other workers (the kernel threads) are not in it
 
 
 class Timers:
@@ -73,7 +73,7 @@ class Timers:
                         on_cpu, runnable = (b - a for a, b in zip(sched0, _schedstat()))
                         timers.thread_runnable_s[key[0]] += runnable
                         timers.native_ids[threading.get_native_id()] = key[0]
-                        # numba's pool threads of this thread end with it: their CPU is read now
+                        # threads a library started for this thread may end with it: their CPU is read now
                         for tid, task_cpu in _task_cpu_s().items():
                             timers.task_cpu_s[tid] = max(timers.task_cpu_s.get(tid, 0.0), task_cpu)
                 if stack:
@@ -275,8 +275,10 @@ def report(timers: Timers, run_wall_s: float, scan_passes: int, cpu_before: dict
     for name, s in timers.thread_cpu_s.items():
         cpu_groups[_group(name)] += s
     for group, s in sorted(cpu_groups.items(), key=lambda kv: -kv[1]):
-        print(f"  {s * per:10.1f}  {group} (its own CPU; parallel kernels' other threads below)")
-    print(f"  {numba_cpu * per:10.1f}  threads not started by Python (numba's thread pools)")
+        print(f"  {s * per:10.1f}  {group} (its own CPU)")
+    print(
+        f"  {numba_cpu * per:10.1f}  threads not started by Python (a library's own; the kernels run on Python threads)"
+    )
     rest = total_cpu - numba_cpu - sum(cpu_groups.values())
     print(f"  {rest * per:10.1f}  the rest (threads that ended unseen, untimed code)")
     print(f"  {total_cpu * per:10.1f}  the process, from the run's start ({total_cpu / run_wall_s:.2f} cores busy)")

@@ -15,6 +15,10 @@ from pathlib import Path
 
 # seconds a run waits for the helper to end once asked to (it is killed after that)
 STOP_WAIT_S = 5.0
+# set to 0 to start no helper (the run then compiles every kernel itself)
+ENV_SWITCH = "APGAME_EVAL_COMPILE_HELPER"
+# seconds between the helper's looks at whether its run still lives
+PARENT_CHECK_S = 0.5
 
 
 def helper_args(config, concurrently: bool) -> list[str]:
@@ -31,18 +35,23 @@ def helper_args(config, concurrently: bool) -> list[str]:
 
 def start(config, concurrently: bool) -> subprocess.Popen | None:
     """The helper for a run of `config`, when the kernel cache is empty and the process has a second
-    core to give it; else None. Its output is discarded."""
+    core to give it (and APGAME_EVAL_COMPILE_HELPER is not 0); else None. Its output is discarded."""
     from .kernel_cache import kernels_cached
     from .kernel_threads import cores
 
-    if cores() < 2 or kernels_cached():
+    if os.environ.get(ENV_SWITCH, "1") == "0" or cores() < 2 or kernels_cached():
         return None
-    package_root = str(Path(__file__).resolve().parents[1])  # the same source, so the same cache entries
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    # the helper must import this very source (its cache entries are keyed by the files): a source
+    # tree on sys.path by other means than an install is put on the child's path, an install is not
+    # (site-packages ahead of the standard library would shadow it)
+    package_root = str(Path(__file__).resolve().parents[1])
+    if package_root not in _site_dirs():
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+    args = [*helper_args(config, concurrently), str(os.getpid())]
     try:
         return subprocess.Popen(
-            [sys.executable, "-m", "m3ed_eval.compile_helper", *helper_args(config, concurrently)],
+            [sys.executable, "-m", "m3ed_eval.compile_helper", *args],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -50,6 +59,13 @@ def start(config, concurrently: bool) -> subprocess.Popen | None:
         )
     except OSError:  # no process to spare: the run compiles everything itself, as without a helper
         return None
+
+
+def _site_dirs() -> set[str]:
+    import site
+
+    dirs = [*site.getsitepackages(), site.getusersitepackages()]
+    return {str(Path(d).resolve()) for d in dirs}
 
 
 def stop(helper: subprocess.Popen | None) -> None:
@@ -104,6 +120,21 @@ def integrate_small_scans(threads: int, no_return_free: bool, discretize: bool, 
     m.realized_gain(probe)
 
 
+def _end_with_parent(parent_pid: int) -> None:
+    """A thread that ends this process once its run has gone (a run killed outright cannot stop its
+    helper): the parent then is no longer this process's parent."""
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 if __name__ == "__main__":
-    threads_arg, *flags = sys.argv[1:]
+    threads_arg, *flags, parent_arg = sys.argv[1:]
+    _end_with_parent(int(parent_arg))
     integrate_small_scans(int(threads_arg), *(flag == "1" for flag in flags))

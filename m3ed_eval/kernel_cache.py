@@ -18,18 +18,24 @@ _noted = False  # once per process, however many runs it makes
 
 
 def kernels_cached() -> bool:
-    """True when the cache holds the realized-gain kernel for this source, numba and Python version.
+    """True when the cache holds, for this source, numba and Python version, the realized-gain kernel
+    and a scan's world-rays kernel (clean or noisy).
 
-    Every run's first step ends with it, after the map's other kernels, and so does the compile
-    helper (compile_helper): a helper or a run stopped part-way leaves it uncompiled, so the next run
-    says it compiles and starts a helper again. Reading its index compiles nothing. numba's index
-    reader is internal: should it or the kernel's name change, the answer is True (no note, no
+    Every run's first step compiles both, the realized gain after the map's other kernels. The
+    compile helper (compile_helper) compiles the first but never the second, so a helper that
+    finished while its run was stopped early, or a run stopped part-way, still leaves the next run
+    to say that it compiles and to start a helper. Reading an index compiles nothing. numba's index
+    reader is internal: should it or a kernel's name change, the answer is True (no note, no
     helper) rather than a failed run or a note on every run (test_cli_run then fails).
     """
     try:
+        from .datasets.scan import _noisy_rays_world, _valid_rays_world
         from .mapping.gains import realized_from_record
 
-        return bool(realized_from_record._cache._cache_file._load_index())
+        def cached(kernel) -> bool:
+            return bool(kernel._cache._cache_file._load_index())
+
+        return cached(realized_from_record) and (cached(_valid_rays_world) or cached(_noisy_rays_world))
     except (ImportError, AttributeError):
         return True
     except (OSError, EOFError, ValueError, pickle.UnpicklingError):  # an unreadable index: numba recompiles

@@ -56,12 +56,27 @@ def split(task, workers: int) -> list:
     if workers <= 1:
         return [task(0)]
     pool = _executor()
-    futures = [pool.submit(task, w) for w in range(1, workers)]
+    futures = []
     try:
+        for w in range(1, workers):  # a submit that fails leaves the ones before it running: waited for
+            futures.append(pool.submit(task, w))
         first = task(0)
     finally:
-        wait(futures)
+        _wait_all(futures)
     return [first] + [f.result() for f in futures]
+
+
+def _wait_all(futures) -> None:
+    """Until every future is done, even through a Ctrl-C (raised once they are)."""
+    interrupted = None
+    while True:
+        try:
+            wait(futures)
+            break
+        except KeyboardInterrupt as exc:
+            interrupted = exc
+    if interrupted is not None:
+        raise interrupted
 
 
 def _executor() -> ThreadPoolExecutor:

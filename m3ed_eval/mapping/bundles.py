@@ -2,7 +2,7 @@
 
 A kernel's signature names a handful of bundles instead of twenty arrays in a fixed order, so that
 adding an array edits one bundle and a swapped pair of same-typed arrays cannot pass unnoticed.
-Bundles hold arrays and scalars only, never other bundles: numba's parallel loops refuse nested tuples.
+Bundles hold arrays and scalars only, never other bundles: flat tuples unbox and type fastest.
 """
 
 from collections import namedtuple
@@ -28,15 +28,15 @@ Classified = namedtuple("Classified", ["kinds", "ends", "sector", "box"])
 
 # The free walks of one scan: origins and ends (N, 3) float32, the voxel size and its inverse, and
 # the step bound; `dry` for a dry run (OccupancyMap.prepare_scan: the walk reads nothing of the map).
-# Flat, not holding a Geometry: numba's parallel loops refuse nested tuples.
+# Flat, not holding a Geometry (bundles never nest).
 RayWalk = namedtuple("RayWalk", ["origins", "ends", "res", "inv_res", "max_steps", "dry"])
 
 # The walk's jobs (ray indices in job order) cut into chunks: chunk c is ids[chunk_start[c]:chunk_start[c + 1]].
 Jobs = namedtuple("Jobs", ["ids", "chunk_start"])
 
 # One worker's dense grid over the scan's blocks (WalkGrids rows): its first block and size per
-# axis, per cell a stamp + slot, the cell's 512-bit set, and the cells visited. The parallel walk
-# takes all workers' rows (2D) and hands row w to worker w.
+# axis, per cell a stamp + slot, the cell's 512-bit set, and the cells visited. All workers' rows
+# (2D) make the scan's grids; worker w walks on row w (OccupancyMap._walk_on_grids).
 WorkerGrid = namedtuple("WorkerGrid", ["lo", "n", "meta", "bits", "cells"])
 
 # Rays a worker could not finish on its grid: the ray, its walk state (kx, ky, kz, steps as int64;

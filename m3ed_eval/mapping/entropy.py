@@ -26,7 +26,7 @@ ENTROPY_CACHE = 4096
 
 def new_entropy_cache(rows):
     """Direct-mapped memos of H(p(L)) keyed by the float32 log-odds value (few distinct ones),
-    one row per parallel worker."""
+    one row per chunk of the rays (each chunk memoises on its own row)."""
     return np.full((rows, ENTROPY_CACHE), np.nan, dtype=np.float32), np.zeros((rows, ENTROPY_CACHE))
 
 

@@ -14,8 +14,10 @@ from m3ed_eval.run import workers
 
 @pytest.fixture
 def cores(monkeypatch):
-    """Restores the process's cores after a test that sets them."""
+    """Restores the process's cores, and this thread's share, after a test that sets them."""
     monkeypatch.setattr(kernel_threads, "_cores", None)
+    monkeypatch.setattr(kernel_threads, "_local", threading.local())
+    monkeypatch.setattr(executors, "_STOP_EVENT", None)
     return kernel_threads
 
 

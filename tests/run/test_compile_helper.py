@@ -46,11 +46,13 @@ def _env(cache_dir, threads: int) -> dict:
     [(["none"], False), (["none", "gaussian", "impulse"], True)],
     ids=["one pass walking ahead on 2 threads", "three concurrent passes on 1 thread each"],
 )
-def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, noise, concurrently):
+def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monkeypatch, noise, concurrently):
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)  # as the children's NUMBA_NUM_THREADS
     config = RunConfig().replace(noise=noise).checked()
     args = compile_helper.helper_args(config, concurrently)
     env = _env(tmp_path / "cache", threads=2)
-    helper = subprocess.run([sys.executable, "-m", "m3ed_eval.compile_helper", *args], env=env, timeout=600)
+    helper_command = [sys.executable, "-m", "m3ed_eval.compile_helper", *args, str(os.getpid())]
+    helper = subprocess.run(helper_command, env=env, timeout=600)
     assert helper.returncode == 0
     run = ["-q", "run", str(SAMPLE), "--stop", "3", "--noise", ",".join(noise), "--out", str(tmp_path / "out")]
     done = subprocess.run(
@@ -60,6 +62,8 @@ def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, nois
     compiled = json.loads(done.stdout.splitlines()[-1])
     assert compiled, "the run compiled nothing: the decoder at least is the run's own"
     assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
+    # the helper alone does not make the cache read as filled: the run still says it compiles
+    assert kernel_cache.COMPILING_NOTE in done.stderr, done.stderr
 
 
 def test_helper_args_follow_the_map_options_and_the_passes_share():
@@ -82,6 +86,42 @@ def test_a_run_on_an_empty_cache_starts_a_helper_and_ends_it(tmp_path, monkeypat
     assert helper.returncode is not None  # ended and reaped, not left to compile on after its run
     if os.path.isdir("/proc/self"):
         assert not os.path.exists(f"/proc/{helper.pid}")
+
+
+def _ended(pid: int) -> bool:
+    """The process is gone, or a zombie nobody reaped yet (its code no longer runs)."""
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except OSError:
+        return True
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads process states through /proc")
+def test_a_helper_whose_run_was_killed_ends_on_its_own(tmp_path):
+    # a "run" that starts a helper and exits at once without stopping it, as a killed run would
+    start_and_leave = (
+        "import os, subprocess, sys; "
+        "p = subprocess.Popen([sys.executable, '-m', 'm3ed_eval.compile_helper', '1', '0', '0', '0', str(os.getpid())]); "
+        "print(p.pid)"
+    )
+    env = _env(tmp_path / "cache", threads=1)
+    done = subprocess.run([sys.executable, "-c", start_and_leave], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    helper_pid = int(done.stdout)
+    deadline = time.monotonic() + 120
+    while not _ended(helper_pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _ended(helper_pid), "the helper outlived its run"
+    # it ended on its own account, long before it would have compiled its last kernel
+    assert not list((tmp_path / "cache").rglob("gains.realized_from_record-*.nbi"))
+
+
+def test_no_helper_when_switched_off(monkeypatch):
+    monkeypatch.setattr(kernel_cache, "kernels_cached", lambda: False)
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)
+    monkeypatch.setenv(compile_helper.ENV_SWITCH, "0")
+    assert compile_helper.start(RunConfig().checked(), concurrently=True) is None
 
 
 def test_no_helper_on_one_core_or_a_filled_cache(monkeypatch):
