@@ -1,4 +1,5 @@
-"""Shared test helpers: run the console entry point in-process or in a child process, read the CSV files it wrote."""
+"""Shared test helpers: run the console entry point in-process or in a child process, read the CSV files it wrote,
+make one noise pass fail part-way."""
 
 import csv
 import os
@@ -9,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from m3ed_eval.cli import main
+from m3ed_eval.run import NoisePass
 
 
 def exit_code(argv) -> int:
@@ -111,3 +113,15 @@ def cli_peak_rss(args) -> tuple[int, str, float]:
     done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300, check=False)
     code, rss_kb = (int(v) for v in done.stdout.split())
     return code, done.stderr, rss_kb / 1024
+
+
+def fail_pass_at(monkeypatch, exc, noise, at_scan):
+    """The `noise` pass raises `exc` on reaching scan `at_scan`; the other passes go on meanwhile."""
+    original = NoisePass.window
+
+    def window(self, items):
+        if self.noise == noise and items[0][0].index >= at_scan:
+            raise exc
+        return original(self, items)
+
+    monkeypatch.setattr(NoisePass, "window", window)

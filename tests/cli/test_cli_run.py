@@ -6,11 +6,10 @@ import subprocess
 import sys
 
 import pytest
-from cli_helpers import REPO, csv_header, exit_code, read_csv
+from cli_helpers import REPO, csv_header, exit_code, fail_pass_at, read_csv
 
 import m3ed_eval
 from m3ed_eval.errors import InputError
-from m3ed_eval.run import NoisePass
 from m3ed_eval.schema import steps_columns
 
 FAST = ["--rays", "256", "--max-range", "30"]
@@ -183,14 +182,7 @@ def test_unwritable_out_one_line_exit_2(synth_sequence, tmp_path, capsys):
 @pytest.mark.parametrize("exc,code", [(KeyboardInterrupt(), 130), (InputError("x.h5:/ouster/data[3]: bad packet"), 1)])
 def test_cut_short_runs_exit_130_or_1_and_mark_the_summary(synth_sequence, tmp_path, monkeypatch, capsys, exc, code):
     data, _ = synth_sequence
-    original = NoisePass.window
-
-    def window(self, items):
-        if self.noise == "none" and items[0][0].index >= 2:
-            raise exc
-        return original(self, items)
-
-    monkeypatch.setattr(NoisePass, "window", window)
+    fail_pass_at(monkeypatch, exc, "none", at_scan=2)
     assert _main(["-q", "run", str(data), "--rays", "16", "--max-range", "15", "--out", str(tmp_path)]) == code
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert sum(r["noise"] == "none" for r in _read(tmp_path / "steps.csv")) == 2

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from cli_helpers import fail_pass_at
 
 from m3ed_eval import pipeline
 from m3ed_eval.config import RunConfig
@@ -113,14 +114,7 @@ def test_a_budget_too_tight_to_walk_ahead_runs_walking_in_step():
 
 
 def test_a_run_cut_short_leaves_no_walk_running(drive, tmp_path, monkeypatch):
-    original = NoisePass.window
-
-    def window(self, items):
-        if self.noise == "gaussian" and items[0][0].index >= 3:
-            raise KeyboardInterrupt
-        return original(self, items)
-
-    monkeypatch.setattr(NoisePass, "window", window)
+    fail_pass_at(monkeypatch, KeyboardInterrupt(), "gaussian", at_scan=3)
     with pytest.raises(KeyboardInterrupt):
         config = RunConfig.from_options(rays=16, max_range=15.0)  # serial passes: each walks ahead
         run_evaluation(drive, config, tmp_path, quiet=True, warn=print, concurrent_passes=False)

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from cli_helpers import REPO
+from cli_helpers import REPO, fail_pass_at
 from learner_kit import brute_force_best_fixed_loss
 from noise_reference import apply_noise
 
@@ -348,18 +348,6 @@ def test_bits_per_voxel_realized_gains_stay_within_one_bit_per_voxel(small_seque
         assert 0 <= float(r["realized"]) <= 0.1
 
 
-def _failing_window(monkeypatch, exc, noise, at_scan):
-    """The `noise` pass raises `exc` on reaching scan `at_scan`; the other passes go on meanwhile."""
-    original = NoisePass.window
-
-    def window(self, items):
-        if self.noise == noise and items[0][0].index >= at_scan:
-            raise exc
-        return original(self, items)
-
-    monkeypatch.setattr(NoisePass, "window", window)
-
-
 def _assert_cut_short_files_agree(out, noises=("none", "gaussian", "impulse")):
     """steps.csv holds whole passes' rows in pass order, and summary.csv counts exactly those rows."""
     steps, summary = _read(out / "steps.csv"), _read(out / "summary.csv")
@@ -378,7 +366,7 @@ def test_interrupted_run_keeps_rows_and_marks_summary_incomplete(small_sequence,
     out = tmp_path / "out"
     run_evaluation(data, RunConfig.from_options(rays=16, max_range=15.0), out, quiet=True, warn=lambda m: None)
     assert {r["complete"] for r in _read(out / "summary.csv")} == {"true"}  # must not vouch for the rerun
-    _failing_window(monkeypatch, KeyboardInterrupt(), "none", at_scan=3)
+    fail_pass_at(monkeypatch, KeyboardInterrupt(), "none", at_scan=3)
     with pytest.raises(KeyboardInterrupt):
         run_evaluation(data, RunConfig.from_options(rays=16, max_range=15.0), out, quiet=True, warn=lambda m: None)
     steps = _assert_cut_short_files_agree(out)
@@ -456,7 +444,7 @@ def test_reader_error_on_the_prefetch_thread_is_the_same_clear_error(small_seque
 
 def test_a_pass_failing_mid_run_stops_every_pass_and_names_the_error(small_sequence, tmp_path, monkeypatch):
     data, _ = small_sequence
-    _failing_window(monkeypatch, RuntimeError("kernel exploded"), "gaussian", at_scan=4)
+    fail_pass_at(monkeypatch, RuntimeError("kernel exploded"), "gaussian", at_scan=4)
     with pytest.raises(RunFailed, match="RuntimeError: kernel exploded"):
         run_evaluation(data, RunConfig.from_options(rays=16, max_range=15.0), tmp_path, quiet=True, warn=lambda m: None)
     steps = _assert_cut_short_files_agree(tmp_path)
