@@ -34,7 +34,8 @@ def set_cores(n: int) -> None:
 
 def kernel_threads() -> int:
     """How many threads the calling thread's kernels split over (set_kernel_threads, else cores())."""
-    return min(getattr(_local, "threads", None) or cores(), cores())
+    limit = cores()
+    return min(getattr(_local, "threads", None) or limit, limit)
 
 
 def set_kernel_threads(n: int) -> None:

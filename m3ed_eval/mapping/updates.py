@@ -91,9 +91,10 @@ def apply_updates_chunks(blocks, n_blocks, sets, arrays, model, chunk_totals, fi
     n_chunks = chunk_totals.shape[0]
     for c in range(first, last):
         chunk_totals[c, :] = 0
-        first = n_blocks * c // n_chunks
-        last = n_blocks * (c + 1) // n_chunks
-        apply_updates(blocks, first, last, sets, arrays, model, chunk_totals[c])
+        # chunk c's blocks, not to be confused with the run of chunks first..last-1
+        block_first = n_blocks * c // n_chunks
+        block_last = n_blocks * (c + 1) // n_chunks
+        apply_updates(blocks, block_first, block_last, sets, arrays, model, chunk_totals[c])
 
 
 @njit(cache=True, nogil=True)
