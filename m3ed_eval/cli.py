@@ -8,12 +8,11 @@ from __future__ import annotations
 import shlex
 import signal
 import sys
-import threading
 import traceback
 
 import click
 
-from . import __version__
+from . import __version__, interrupts
 from .errors import ApgameError, InputError, RunFailed, Terminated, printable
 
 
@@ -622,18 +621,6 @@ def _hoist_global_flags(argv: list[str]) -> list[str]:
     return flags + [a for a in head if a not in GLOBAL_FLAGS] + argv[cut:]
 
 
-ENDING_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-
-
-def _end_on_first_signal(signum, frame):
-    """The first SIGINT, SIGTERM or SIGHUP ends the process as Ctrl-C does; from then on these
-    signals are ignored, so that a second one cannot cut short the summary being saved (or the
-    exit after it): the process ends with the first signal's code."""
-    for other in ENDING_SIGNALS:
-        signal.signal(other, signal.SIG_IGN)
-    raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
-
-
 def resume_command(argv: list[str], folder) -> list[str]:
     """The command that continues an interrupted `run` of `argv` from its checkpoint in `folder`:
     the same arguments, with --resume FOLDER for --out (and without --overwrite)."""
@@ -656,16 +643,6 @@ def _resume_hint(exc, argv: list[str]) -> str:
     return printable(f"; continue with: {shlex.join(resume_command(argv, folder))}")
 
 
-def _end_like_ctrl_c_on(signums) -> None:
-    """SIGINT/SIGTERM/SIGHUP (Ctrl-C, kill, timeout, schedulers) end a run alike: summary kept, marked incomplete."""
-    if threading.current_thread() is not threading.main_thread():
-        return
-    for signum in signums:
-        # respect a handler someone else installed (or an ignored signal, as nohup leaves SIGHUP)
-        if signal.getsignal(signum) in (signal.SIG_DFL, signal.default_int_handler, None):
-            signal.signal(signum, _end_on_first_signal)
-
-
 # click >= 8.2 raises this for a group called without a command (8.1 prints the help itself)
 _NO_ARGS_IS_HELP = getattr(click.exceptions, "NoArgsIsHelpError", ())
 
@@ -679,7 +656,7 @@ def usage_error_line(exc: click.ClickException) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the click group, map exceptions to exit codes."""
-    _end_like_ctrl_c_on(ENDING_SIGNALS)
+    interrupts.end_like_ctrl_c_on()
     argv = _hoist_global_flags(list(sys.argv[1:] if argv is None else argv))
     debug = "--debug" in argv
     try:

@@ -9,11 +9,14 @@ from __future__ import annotations
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 
+from . import interrupts
+
 _local = threading.local()  # .threads: the calling thread's share of the cores
 _lock = threading.Lock()
 _cores: int | None = None  # the process's cores, when set (a batch worker's share)
 _pool: ThreadPoolExecutor | None = None
 MAX_POOL_THREADS = 64
+_POLL_S = 0.1  # how often a wait for the kernel threads looks for a signal held back
 
 
 def cores() -> int:
@@ -72,8 +75,9 @@ def _wait_all(futures) -> None:
     interrupted = None
     while True:
         try:
-            wait(futures)
-            break
+            if not wait(futures, timeout=_POLL_S).not_done:
+                break
+            interrupts.raise_pending()  # a signal held back from the futures' lock code
         except KeyboardInterrupt as exc:
             interrupted = exc
     if interrupted is not None:

@@ -26,12 +26,13 @@ from .checkpoint import (
 )
 from .config import OptionError, RunConfig
 from .errors import InputError, RunFailed
+from .interrupts import signals_deferred
 from .limits import CLOUD_PIXELS, GB, MIN_MAP_GB, PREFETCH_DEPTH, MemoryPlan
 from .outputs.folder import claim, hold_folder, provenance
 from .outputs.read import RunResult
 from .outputs.write import check_writable
 from .progress import progress
-from .run import NoisePass, Prefetcher, RunOutputs, ScanStream, config_document, describe_skips, signals_deferred
+from .run import NoisePass, Prefetcher, RunOutputs, ScanStream, config_document, describe_skips
 from .run.workers import (
     PassWorker,
     raise_worker_error,

@@ -10,10 +10,13 @@ from __future__ import annotations
 import inspect
 import os
 import re
+import signal
+import threading
 
 import pytest
 from hypothesis import settings
 
+from m3ed_eval import interrupts
 from m3ed_eval.datasets.synth import synthesize
 
 # Property tests draw the same examples on every run of the check (a result is reproducible, a
@@ -118,3 +121,20 @@ def result_folders(tmp_path_factory, make_batch):
         folders[name] = run_evaluation(data, config, root / name, quiet=True).out_dir
     folders["batch"] = make_batch(root / "manifest.toml", data.name, root / "batch", export_map=True)
     return folders
+
+
+@pytest.fixture
+def signal_handlers():
+    """SIGINT, SIGTERM, SIGHUP and the retry timer's SIGALRM handled as `apgame-eval` handles them."""
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers need the main thread")
+    signums = (*interrupts.ENDING_SIGNALS, signal.SIGALRM)
+    before = {s: signal.getsignal(s) for s in signums}
+    for s in signums:
+        signal.signal(s, signal.SIG_DFL)
+    interrupts.end_like_ctrl_c_on()
+    yield
+    signal.setitimer(signal.ITIMER_REAL, 0)
+    interrupts._pending = None
+    for s, handler in before.items():
+        signal.signal(s, handler)

@@ -7,10 +7,12 @@ from __future__ import annotations
 import os
 import time
 
+from .. import interrupts
 from ..errors import InputError, RunFailed
 from .manifest import Job
 
 EXECUTORS = ("local", "dask")
+POLL_S = 0.1  # how often the batch process, waiting for its jobs, looks for a signal held back
 
 
 def _one_line(text: str) -> str:
@@ -55,7 +57,7 @@ def _in_process(jobs, n_jobs, scheduler):
 def _process_pool(jobs, n_jobs, scheduler):
     """Jobs on a local pool of n_jobs worker processes, results as they finish."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     # Never fork: numba's and h5py's state in a forked child is not safe.
     method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
@@ -71,8 +73,13 @@ def _process_pool(jobs, n_jobs, scheduler):
     def results():
         try:
             futures = {pool.submit(_pool_job, job): job for job in jobs}
-            for future in as_completed(futures):
-                yield futures[future], _future_result(futures[future], future.result)
+            order = {future: i for i, future in enumerate(futures)}
+            running = set(futures)
+            while running:  # short waits: a signal held back from the futures' lock code is raised between them
+                done, running = wait(running, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                interrupts.raise_pending()
+                for future in sorted(done, key=order.get):
+                    yield futures[future], _future_result(futures[future], future.result)
         except BaseException:
             stop.set()  # jobs already handed to a worker return at once instead of running
             raise
@@ -156,8 +163,14 @@ def _dask(jobs, n_jobs, scheduler):
         try:
             futures = {client.submit(run_job, job, pure=False): job for job in jobs}
             try:
-                for future in distributed.as_completed(futures):
-                    yield futures[future], _future_result(futures[future], future.result)
+                finished = distributed.as_completed(futures)
+                while not finished.is_empty():
+                    batch = finished.next_batch(block=False)
+                    if not batch:
+                        time.sleep(POLL_S)
+                        interrupts.raise_pending()
+                    for future in batch:
+                        yield futures[future], _future_result(futures[future], future.result)
             except BaseException:
                 client.cancel(list(futures))
                 raise

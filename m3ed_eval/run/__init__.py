@@ -6,7 +6,7 @@ the scan stream on its prefetch thread, the noise passes and their worker thread
 """
 
 from .noise_pass import NoisePass, PassState
-from .outputs import RunOutputs, config_document, signals_deferred
+from .outputs import RunOutputs, config_document
 from .prefetch import Prefetcher
 from .sampling import SampledRays, beam_candidates, no_return_rays, sample_rays
 from .stream import ScanStream, describe_skips
@@ -23,5 +23,4 @@ __all__ = [
     "describe_skips",
     "no_return_rays",
     "sample_rays",
-    "signals_deferred",
 ]

@@ -9,8 +9,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
-import threading
 from pathlib import Path
 
 from .. import __version__
@@ -233,26 +231,3 @@ def _failure_of(write) -> str | None:
     except OSError as exc:
         return str(exc.strerror or exc)
     return None
-
-
-@contextlib.contextmanager
-def signals_deferred():
-    """SIGINT, SIGTERM and SIGHUP are held back (dropped: the run is ending anyway) while a run cut
-    short saves what it can; the handlers before are back afterwards. Only the main thread can."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    held = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
-    for signum, handler in held.items():
-        if handler not in (signal.SIG_IGN, None):
-            signal.signal(signum, _hold_signal)
-    try:
-        yield
-    finally:
-        for signum, handler in held.items():
-            if handler is not None:
-                signal.signal(signum, handler)
-
-
-def _hold_signal(signum, frame) -> None:
-    """A signal while the summary is being written: nothing to do, the run is already ending."""

@@ -8,6 +8,8 @@ from __future__ import annotations
 import queue
 import threading
 
+from .. import interrupts
+
 _END = object()
 _POLL_S = 0.1  # how often a blocked side looks whether the other side has stopped
 
@@ -20,6 +22,8 @@ def put_unless_stopped(q: queue.Queue, item, stop: threading.Event) -> bool:
             return True
         except queue.Full:
             continue
+        finally:
+            interrupts.raise_pending()  # a signal held back from the queue's lock code
     return False
 
 
@@ -27,6 +31,7 @@ def join_interruptibly(thread: threading.Thread) -> None:
     """Wait for `thread` in short joins, so that Ctrl-C reaches the waiting (main) thread."""
     while thread.is_alive():
         thread.join(timeout=_POLL_S)
+        interrupts.raise_pending()
 
 
 class _Failure:
@@ -81,6 +86,8 @@ class Prefetcher:
                 if not self._thread.is_alive() and self._queue.empty():
                     raise StopIteration from None
                 continue
+            finally:
+                interrupts.raise_pending()  # a signal held back from the queue's lock code
             if item is _END:
                 self._stop.set()
                 raise StopIteration

@@ -9,7 +9,7 @@ import queue
 import threading
 import time
 
-from .. import kernel_threads
+from .. import interrupts, kernel_threads
 from ..limits import PASS_QUEUE_DEPTH
 from . import ahead
 from .noise_pass import NoisePass
@@ -60,6 +60,7 @@ class PassWorker:
         """Until this worker's passes have taken `items` items (or the run is stopping)."""
         while self.fed < items and not self.stop.is_set():
             time.sleep(0.005)
+            interrupts.raise_pending()
 
 
 def runs_concurrently(passes: int, concurrent: bool) -> bool:

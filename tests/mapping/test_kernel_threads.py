@@ -1,13 +1,16 @@
 """kernel_threads: a kernel's chunks split over Python threads, the thread-local share, a batch worker's cores."""
 
+import signal
 import threading
 import time
 
 import numpy as np
 import pytest
+from signal_kit import hold_back, without_retry_timer
 
 from m3ed_eval import kernel_threads
 from m3ed_eval.batch import executors
+from m3ed_eval.errors import Terminated
 from m3ed_eval.mapping import OccupancyMap
 from m3ed_eval.run import workers
 
@@ -63,6 +66,24 @@ def test_an_error_is_raised_only_once_every_task_has_returned():
 
     with pytest.raises(KeyError):
         kernel_threads.split(late_failure, 2)
+
+
+def test_a_held_signal_is_raised_once_every_task_has_returned(signal_handlers):
+    """A signal held back from lock code (m3ed_eval.interrupts): the wait for the kernel threads raises
+    it between its short waits, but only once no task still writes into shared arrays."""
+    without_retry_timer()
+    finished = []
+
+    def task(w):
+        if w == 0:
+            hold_back(signal.SIGTERM)
+            return
+        time.sleep(0.3)
+        finished.append(w)
+
+    with pytest.raises(Terminated):
+        kernel_threads.split(task, 2)
+    assert finished == [1]
 
 
 def test_the_share_is_per_thread_and_never_above_the_process_cores(cores):

@@ -1,12 +1,16 @@
 """The prefetching reader: bounded read-ahead, errors handed over unchanged, and a clean stop."""
 
+import functools
+import queue
+import signal
 import threading
 import time
 
 import pytest
+from signal_kit import hold_back, without_retry_timer
 
-from m3ed_eval.errors import InputError
-from m3ed_eval.run.prefetch import Prefetcher
+from m3ed_eval.errors import InputError, Terminated
+from m3ed_eval.run.prefetch import Prefetcher, join_interruptibly, put_unless_stopped
 
 
 def test_items_come_in_order_and_the_queue_never_holds_more_than_its_bound():
@@ -68,3 +72,46 @@ def test_close_stops_the_worker_after_its_current_item():
 def test_depth_must_be_a_positive_integer():
     with pytest.raises(ValueError):
         Prefetcher(iter(()), depth=0)
+
+
+def _nothing_until(release):
+    release.wait(60)
+    yield 1
+
+
+def _full_queue():
+    full = queue.Queue(maxsize=1)
+    full.put(0)
+    return full
+
+
+def _thread_waiting_for(release):
+    thread = threading.Thread(target=release.wait, daemon=True)
+    thread.start()
+    return thread
+
+
+# each makes a wait that lasts until `release` is set (a put: its stop event)
+WAITS = {
+    "the consumer waiting for an item": lambda release: functools.partial(next, Prefetcher(_nothing_until(release))),
+    "a put waiting for room": lambda release: functools.partial(put_unless_stopped, _full_queue(), 1, release),
+    "a join of a running thread": lambda release: functools.partial(join_interruptibly, _thread_waiting_for(release)),
+}
+
+
+@pytest.mark.parametrize("wait", WAITS)
+def test_a_held_signal_is_raised_by_the_main_threads_waiting_loop(signal_handlers, wait):
+    """A signal held back from lock code (m3ed_eval.interrupts), with no retry timer: the loop raises
+    it between its short waits, instead of waiting on (here until the test gives up, and fails)."""
+    without_retry_timer()
+    release = threading.Event()
+    give_up = threading.Timer(20, release.set)
+    give_up.start()
+    waiting = WAITS[wait](release)
+    hold_back(signal.SIGTERM)
+    try:
+        with pytest.raises(Terminated):
+            waiting()
+    finally:
+        release.set()
+        give_up.cancel()

@@ -1,0 +1,49 @@
+"""A signal delivered as if it had arrived while the main thread ran lock code (a frame of a thread
+blocked in Queue.get), for tests that use conftest's `signal_handlers` (the CLI's handlers installed)."""
+
+import contextlib
+import queue
+import signal
+import sys
+import threading
+import time
+
+
+@contextlib.contextmanager
+def thread_blocked_in_a_queue():
+    """A thread blocked in Queue.get (inside threading.Condition.wait): its innermost frame."""
+    q: queue.Queue = queue.Queue()
+    thread = threading.Thread(target=q.get, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 10
+    frame = None
+    while time.monotonic() < deadline:
+        frame = sys._current_frames().get(thread.ident)
+        if frame is not None and frame.f_code.co_name == "wait":
+            break
+        time.sleep(0.001)
+    assert frame.f_code.co_name == "wait" and frame.f_globals["__name__"] == "threading"
+    try:
+        yield frame
+    finally:
+        q.put(None)
+        thread.join()
+
+
+def deliver(signum, frame) -> None:
+    """The installed handler called as on `signum` arriving while `frame` runs: in lock code it must not raise."""
+    try:
+        signal.getsignal(signum)(signum, frame)
+    except KeyboardInterrupt as exc:  # pytest would stop the whole session on it
+        raise AssertionError(f"raised inside lock code: {exc!r}") from None
+
+
+def hold_back(signum) -> None:
+    """`signum` as if it had arrived in lock code: held back, to be raised at the next safe point."""
+    with thread_blocked_in_a_queue() as frame:
+        deliver(signum, frame)
+
+
+def without_retry_timer() -> None:
+    """Only the waiting loops raise a held signal from now on (the test shows that they do)."""
+    signal.signal(signal.SIGALRM, signal.SIG_IGN)
