@@ -23,6 +23,7 @@ RETRY_S = 0.005
 LOCK_KEEPING_PACKAGES = frozenset({"threading", "queue", "concurrent", "multiprocessing", "tqdm"})
 
 _pending: int | None = None  # a signal received but not raised yet
+_ended = False  # the first ending signal has arrived
 _deferring = 0  # inside signals_deferred(): nothing is raised
 
 
@@ -43,9 +44,14 @@ def _end_on_first_signal(signum, frame) -> None:
     """The first SIGINT, SIGTERM or SIGHUP ends the process as Ctrl-C does; from then on these
     signals are ignored, so that a second one cannot cut short the summary being saved (or the
     exit after it): the process ends with the first signal's code."""
-    global _pending
+    global _pending, _ended
+    if _ended:  # a second one, arrived before this one's handler had set the others aside
+        return
+    _ended = True
     for other in ENDING_SIGNALS:
-        signal.signal(other, signal.SIG_IGN)
+        # a handler that does nothing, not SIG_IGN: a second signal already on its way when this
+        # one is set would find SIG_IGN and make Python print "Signal N ignored due to race condition"
+        signal.signal(other, _ignore)
     _pending = signum
     _raise_where_safe(frame)
 
@@ -94,19 +100,21 @@ def signals_deferred():
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signum: signal.getsignal(signum) for signum in ENDING_SIGNALS}
-    for signum, handler in held.items():
-        if handler not in (signal.SIG_IGN, None):
-            signal.signal(signum, _hold_signal)
+    # counted first and last: signal.signal runs the handlers of signals already arrived, and a
+    # retry timer's must not raise a held signal while the handlers are being swapped
     _deferring += 1
+    held = {signum: signal.getsignal(signum) for signum in ENDING_SIGNALS}
     try:
+        for signum, handler in held.items():
+            if handler not in (signal.SIG_IGN, None):
+                signal.signal(signum, _ignore)
         yield
     finally:
-        _deferring -= 1
         for signum, handler in held.items():
             if handler is not None:
                 signal.signal(signum, handler)
+        _deferring -= 1
 
 
-def _hold_signal(signum, frame) -> None:
-    """A signal while the summary is being written: nothing to do, the run is already ending."""
+def _ignore(signum, frame) -> None:
+    """A signal once the run is ending (a second one, or one while the summary is written): nothing to do."""

@@ -135,6 +135,6 @@ def signal_handlers():
     interrupts.end_like_ctrl_c_on()
     yield
     signal.setitimer(signal.ITIMER_REAL, 0)
-    interrupts._pending = None
+    interrupts._pending, interrupts._ended = None, False
     for s, handler in before.items():
         signal.signal(s, handler)

@@ -25,7 +25,8 @@ def test_a_signal_in_our_code_is_raised_at_once(signal_handlers, signum, raised)
     with pytest.raises(raised) as caught:
         signal.getsignal(signum)(signum, sys._getframe())
     assert getattr(caught.value, "signum", signal.SIGINT) == signum
-    assert all(signal.getsignal(s) == signal.SIG_IGN for s in interrupts.ENDING_SIGNALS)  # the first one only
+    for other in interrupts.ENDING_SIGNALS:  # the first one only: the others do nothing from now on
+        signal.getsignal(other)(other, sys._getframe())
 
 
 def test_a_signal_in_lock_code_is_held_until_the_main_threads_next_wait_loop(signal_handlers):
