@@ -198,7 +198,7 @@ SUMMARY_STATS = _columns(
         "wilcoxon_p",
         float,
         "",
-        "two-sided p-value of the paired Wilcoxon signed-rank test (scipy) of the learner's per-step "
+        "two-sided p-value of the paired Wilcoxon signed-rank test (as scipy.stats.wilcoxon) of the learner's per-step "
         "errors (error_<learner>) against baseline's; blank for baseline and where every difference is 0",
     ),
     (

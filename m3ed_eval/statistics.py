@@ -8,13 +8,12 @@ object; a series too short for the statistic gives blanks (None), never an error
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
-# scipy.stats and scipy.optimize take ~1.3 s to import: imported where used, so that the commands
-# that load this module without computing statistics (info, convert, plot, ...) do not pay it
+# scipy.optimize takes ~0.3 s to import: imported where used, so that the commands that load this
+# module without computing a calibration (info, convert, plot, ...) do not pay it
 
 __all__ = [
     "BOOTSTRAP_BLOCK_STEPS",
@@ -156,21 +155,113 @@ def block_bootstrap(
     return BootstrapIntervals(mean, reduction, resamples, block_steps)
 
 
+# How the two-sided paired signed-rank test gets its p-value, by sample size n (zero differences
+# counted) as scipy.stats.wilcoxon's default method="auto" does, so that the p-values are scipy's:
+# the exact null distribution up to EXACT_MAX_N without ties or zero differences, an exact sign-flip
+# enumeration up to SIGN_FLIP_MAX_N with them, else the normal approximation (tie-corrected, no
+# continuity correction). Written here because importing scipy.stats costs every run ~0.8 s.
+WILCOXON_EXACT_MAX_N = 50
+WILCOXON_SIGN_FLIP_MAX_N = 13
+
+
 def wilcoxon_p(errors, baseline_errors) -> float | None:
     """Two-sided p-value of the paired Wilcoxon signed-rank test of per-step `errors` against
-    `baseline_errors` (scipy.stats.wilcoxon, its defaults: zero differences dropped); None where it is
-    undefined (no steps, every difference zero, values not finite)."""
+    `baseline_errors` (as scipy.stats.wilcoxon with its defaults: zero differences dropped from the
+    ranks); None where it is undefined (no steps, every difference zero, values not finite)."""
     a, b = np.asarray(errors, dtype=np.float64), np.asarray(baseline_errors, dtype=np.float64)
     if a.size == 0 or a.shape != b.shape or not (np.isfinite(a).all() and np.isfinite(b).all()):
         return None
-    if not np.any(a - b != 0):
+    d = (a - b).ravel()
+    nonzero = d != 0
+    if not nonzero.any():
         return None
-    from scipy.stats import wilcoxon
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # few steps: scipy warns that its approximation is rough
-        p = float(wilcoxon(a, b).pvalue)
+    ranks, tie_sizes = _ranks_of_nonzero(d, nonzero)
+    r_plus = float(np.sum((d > 0).astype(np.float64) * ranks))
+    ties, zeros = bool(np.any(tie_sizes > 1)), not nonzero.all()
+    if d.size <= WILCOXON_EXACT_MAX_N and not (ties or zeros):
+        p = _exact_p(r_plus, d.size)
+    elif d.size <= WILCOXON_SIGN_FLIP_MAX_N:
+        p = _sign_flip_p(r_plus, np.where(nonzero, ranks, 0.0))
+    else:
+        p = _normal_p(r_plus, int(nonzero.sum()), tie_sizes)
     return p if math.isfinite(p) else None
+
+
+def _ranks_of_nonzero(d, nonzero):
+    """Average ranks (1 = smallest) of |d| among the nonzero differences (0 at the zeros), and the
+    sizes of their groups of equal |d|."""
+    magnitude = np.abs(d[nonzero])
+    order = np.argsort(magnitude, kind="mergesort")
+    sorted_magnitude = magnitude[order]
+    starts = np.flatnonzero(np.r_[True, sorted_magnitude[1:] != sorted_magnitude[:-1]])
+    tie_sizes = np.diff(np.r_[starts, magnitude.size])
+    # a group of equal values from rank s + 1 to s + t shares their mean, s + (t + 1) / 2
+    group_rank = starts + (tie_sizes + 1) / 2.0
+    sorted_ranks = np.repeat(group_rank, tie_sizes)
+    ranks_nonzero = np.empty(magnitude.size)
+    ranks_nonzero[order] = sorted_ranks
+    ranks = np.zeros(d.size)
+    ranks[nonzero] = ranks_nonzero
+    return ranks, tie_sizes
+
+
+def _exact_p(r_plus: float, n: int) -> float:
+    """From the exact null distribution of the sum of positive ranks 1..n (2**n equally likely sign
+    patterns): each tail summed directly up to the mean, as 1 - the other tail past it."""
+    pmf = _signed_rank_pmf(n)
+    mean = n * (n + 1) / 4
+
+    def cdf(k):
+        return pmf[: k + 1].sum() if k <= mean else 1 - pmf[k + 1 :].sum()
+
+    def sf(k):
+        return pmf[k:].sum() if k <= mean else 1 - pmf[:k].sum()
+
+    p = 2 * min(sf(math.floor(r_plus)), cdf(math.ceil(r_plus)))
+    return float(min(max(p, 0.0), 1.0))
+
+
+def _signed_rank_pmf(n: int) -> np.ndarray:
+    """P(sum of positive ranks = k), k = 0 .. n(n+1)/2: rank j joins the sum or not with one half
+    each (every value a multiple of 2**-n: exact in float64 for n <= 50)."""
+    pmf = np.ones(1)
+    for j in range(1, n + 1):
+        grown = np.zeros(pmf.size + j)
+        grown[: pmf.size] = pmf * 0.5
+        grown[j:] += pmf * 0.5
+        pmf = grown
+    return pmf
+
+
+def _sign_flip_p(r_plus: float, ranks) -> float:
+    """Exact permutation p-value over all 2**n sign patterns of the differences (a zero stays out
+    of the sum whatever its sign): twice the smaller tail's share, at most 1."""
+    n = ranks.size
+    patterns = (np.arange(1 << n)[:, None] >> np.arange(n)[None, :]) & 1
+    null = patterns.astype(np.float64) @ ranks  # sums of multiples of 0.5: exact
+    tail = min(np.count_nonzero(null <= r_plus), np.count_nonzero(null >= r_plus))
+    return float(min(2 * (tail / (1 << n)), 1.0))
+
+
+def _normal_p(r_plus: float, count: int, tie_sizes) -> float:
+    """Normal approximation: z = (R+ - n(n+1)/4) / sqrt((n(n+1)(2n+1) - sum(t^3 - t)/2) / 24) over the
+    n nonzero differences with t their tie group sizes; p = 2 Phi(-|z|)."""
+    n = float(count)
+    t = tie_sizes.astype(np.float64)
+    se = math.sqrt((n * (n + 1.0) * (2.0 * n + 1.0) - float(np.sum(t**3 - t)) / 2) / 24)
+    z = (r_plus - n * (n + 1.0) * 0.25) / se
+    return 2 * _normal_cdf(-abs(z))
+
+
+def _normal_cdf(x: float) -> float:
+    """Phi(x) by erf near 0 and erfc in the tails (where 0.5 + 0.5 erf would lose the digits)."""
+    y = x * _SQRT_HALF
+    return (
+        0.5 + 0.5 * math.erf(y) if abs(y) < _SQRT_HALF else (0.5 * math.erfc(-y) if y < 0 else 1 - 0.5 * math.erfc(y))
+    )
+
+
+_SQRT_HALF = math.sqrt(0.5)
 
 
 def calibration(estimates, realized) -> Calibration | None:

@@ -3,11 +3,16 @@ on the same differences, a pool-adjacent-violators fit written here, and the MSE
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import wilcoxon
 from stats_kit import pava_reference
 
+from m3ed_eval.outputs.csv_format import fmt_float
 from m3ed_eval.statistics import (
     BOOTSTRAP_STREAM,
     block_bootstrap,
@@ -98,6 +103,41 @@ def test_wilcoxon_p_is_scipys_on_the_same_differences(n):
     learner = base + gen.normal(-0.05, 0.2, n)
     expected = wilcoxon(learner - base).pvalue  # the one-sample form on the differences
     assert wilcoxon_p(learner, base) == pytest.approx(expected, rel=1e-12)
+
+
+# The branches of scipy's method="auto", each by the differences that reach it: sizes around its
+# bounds (13 and 50 differences), with ties and zero differences (small integer steps) or without.
+WILCOXON_CASES = {
+    "exact, distinct": (st.integers(1, 50), False),
+    "sign flips, ties or zeros": (st.integers(1, 13), True),
+    "normal, ties or zeros": (st.integers(14, 60), True),
+    "normal, distinct": (st.integers(51, 120), False),
+}
+
+
+@pytest.mark.parametrize("case", WILCOXON_CASES)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_wilcoxon_p_equals_scipys_and_writes_the_same_cell_in_every_branch(case, data):
+    sizes, tied = WILCOXON_CASES[case]
+    n = data.draw(sizes)
+    seed = data.draw(st.integers(0, 2**32 - 1))
+    gen = np.random.default_rng(seed)
+    base = gen.uniform(0, 1, n)
+    if tied:  # steps of 1/8 (exact in binary): equal magnitudes and zeros are common
+        diff = gen.integers(-3, 4, n) / 8.0
+    else:
+        diff = gen.normal(data.draw(st.floats(-0.5, 0.5)), 0.2, n)
+    learner = base + diff
+    if not (learner - base != 0).any():
+        assert wilcoxon_p(learner, base) is None
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        expected = float(wilcoxon(learner, base).pvalue)
+    got = wilcoxon_p(learner, base)
+    assert got == pytest.approx(expected, rel=1e-12, abs=1e-300)
+    assert fmt_float(got) == fmt_float(expected)  # the summary.csv cell
 
 
 def test_wilcoxon_p_undefined_cases_are_blank():

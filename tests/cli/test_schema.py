@@ -80,10 +80,8 @@ def test_the_metrics_and_the_table_are_maths_and_text_only_and_the_schema_names_
         "__future__",
         "dataclasses",
         "math",
-        "warnings",
         "numpy",
         "scipy.optimize",
-        "scipy.stats",
     }
     assert _imports(package / "table.py") == {"__future__", "math", ".formulas", ".metrics", ".schema"}
     # the columns know the files' names, never how they are written or read
