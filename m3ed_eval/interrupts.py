@@ -71,13 +71,20 @@ def _raise_where_safe(frame) -> None:
 
 
 def in_lock_code(frame) -> bool:
-    """Whether `frame`, or a frame that called it, runs code of LOCK_KEEPING_PACKAGES."""
+    """Whether `frame` runs code of LOCK_KEEPING_PACKAGES, or code they called: the frames from
+    `frame` out to the first of this package's own are looked at, so that the package's code run
+    under a lock package's frame (a loop over tqdm(...)) is not taken for lock code."""
     while frame is not None:
-        name = frame.f_globals.get("__name__") or ""
-        if name.partition(".")[0] in LOCK_KEEPING_PACKAGES:
+        package = (frame.f_globals.get("__name__") or "").partition(".")[0]
+        if package == _OWN_PACKAGE:
+            return False
+        if package in LOCK_KEEPING_PACKAGES:
             return True
         frame = frame.f_back
     return False
+
+
+_OWN_PACKAGE = __name__.partition(".")[0]
 
 
 def raise_pending() -> None:
@@ -87,7 +94,7 @@ def raise_pending() -> None:
     if _pending is None or _deferring or threading.current_thread() is not threading.main_thread():
         return
     signum, _pending = _pending, None
-    if hasattr(signal, "setitimer"):
+    if signal.getsignal(signal.SIGALRM) is _retry:  # only our own retry timer
         signal.setitimer(signal.ITIMER_REAL, 0)
     raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
 
@@ -95,8 +102,14 @@ def raise_pending() -> None:
 @contextlib.contextmanager
 def signals_deferred():
     """SIGINT, SIGTERM and SIGHUP are held back (dropped: the run is ending anyway) while a run cut
-    short saves what it can; the handlers before are back afterwards. Only the main thread can."""
-    global _deferring
+    short saves what it can; the handlers before are back afterwards. Only the main thread can.
+
+    A first signal that still got through (while the handlers were being swapped) is dropped too,
+    and the next one ends the process as a first one does. One held back before is raised by the
+    next waiting loop (in-process batch jobs: the next job's).
+    """
+    global _deferring, _pending, _ended
+    ended_before = _ended
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -113,6 +126,8 @@ def signals_deferred():
         for signum, handler in held.items():
             if handler is not None:
                 signal.signal(signum, handler)
+        if _deferring == 1 and _ended and not ended_before:
+            _pending, _ended = None, False
         _deferring -= 1
 
 

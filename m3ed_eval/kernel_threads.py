@@ -75,9 +75,10 @@ def _wait_all(futures) -> None:
     interrupted = None
     while True:
         try:
-            if not wait(futures, timeout=_POLL_S).not_done:
-                break
+            done = not wait(futures, timeout=_POLL_S).not_done
             interrupts.raise_pending()  # a signal held back from the futures' lock code
+            if done:
+                break
         except KeyboardInterrupt as exc:
             interrupted = exc
     if interrupted is not None:

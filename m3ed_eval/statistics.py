@@ -169,9 +169,11 @@ def wilcoxon_p(errors, baseline_errors) -> float | None:
     `baseline_errors` (as scipy.stats.wilcoxon with its defaults: zero differences dropped from the
     ranks); None where it is undefined (no steps, every difference zero, values not finite)."""
     a, b = np.asarray(errors, dtype=np.float64), np.asarray(baseline_errors, dtype=np.float64)
+    if a.ndim != 1 or b.ndim != 1:
+        raise ValueError(f"wilcoxon_p: one series of steps each, not arrays of shape {a.shape} and {b.shape}")
     if a.size == 0 or a.shape != b.shape or not (np.isfinite(a).all() and np.isfinite(b).all()):
         return None
-    d = (a - b).ravel()
+    d = a - b
     nonzero = d != 0
     if not nonzero.any():
         return None

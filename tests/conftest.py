@@ -129,6 +129,7 @@ def signal_handlers():
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signal handlers need the main thread")
     signums = (*interrupts.ENDING_SIGNALS, signal.SIGALRM)
+    signal.setitimer(signal.ITIMER_REAL, 0)  # no alarm left armed finds SIGALRM at its default
     before = {s: signal.getsignal(s) for s in signums}
     for s in signums:
         signal.signal(s, signal.SIG_DFL)

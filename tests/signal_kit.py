@@ -8,6 +8,8 @@ import sys
 import threading
 import time
 
+from m3ed_eval import interrupts
+
 
 @contextlib.contextmanager
 def thread_blocked_in_a_queue():
@@ -38,8 +40,12 @@ def deliver(signum, frame) -> None:
         raise AssertionError(f"raised inside lock code: {exc!r}") from None
 
 
-def hold_back(signum) -> None:
-    """`signum` as if it had arrived in lock code: held back, to be raised at the next safe point."""
+def hold_back(signum, retry_timer: bool = False) -> None:
+    """`signum` as if it had arrived in lock code: held back, to be raised at the next safe point.
+    Without `retry_timer` no 5 ms retry can land outside the test's pytest.raises (pytest would stop
+    the whole session on a KeyboardInterrupt): only the waiting loops raise it."""
+    if not retry_timer:
+        without_retry_timer()
     with thread_blocked_in_a_queue() as frame:
         deliver(signum, frame)
 
@@ -47,3 +53,12 @@ def hold_back(signum) -> None:
 def without_retry_timer() -> None:
     """Only the waiting loops raise a held signal from now on (the test shows that they do)."""
     signal.signal(signal.SIGALRM, signal.SIG_IGN)
+
+
+def nothing_held() -> bool:
+    """Whether raise_pending() raises nothing (a KeyboardInterrupt would stop pytest's whole session)."""
+    try:
+        interrupts.raise_pending()
+    except KeyboardInterrupt:
+        return False
+    return True

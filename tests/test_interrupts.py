@@ -5,12 +5,15 @@ import signal
 import sys
 import threading
 import time
+import types
 
 import pytest
-from signal_kit import hold_back, thread_blocked_in_a_queue
+from signal_kit import deliver, hold_back, nothing_held, thread_blocked_in_a_queue
+from tqdm import tqdm
 
 from m3ed_eval import interrupts
 from m3ed_eval.errors import Terminated
+from m3ed_eval.run import workers
 
 
 def test_lock_code_is_threadings_and_its_callers_frames_not_ours():
@@ -18,6 +21,57 @@ def test_lock_code_is_threadings_and_its_callers_frames_not_ours():
         assert interrupts.in_lock_code(frame)
         assert interrupts.in_lock_code(frame.f_back)  # queue.get, which called it
     assert not interrupts.in_lock_code(sys._getframe())
+
+
+def test_our_code_run_inside_a_loop_over_tqdm_is_not_lock_code():
+    """A decoder's loop `for sweep in progress(...)` runs the package's code under tqdm's __iter__."""
+    stop = threading.Event()
+    pass_worker = types.SimpleNamespace(fed=0, stop=stop)
+
+    def items():
+        workers.PassWorker.wait_fed(pass_worker, 1)  # the package's own code, sleeping until stop
+        yield 1
+
+    thread = threading.Thread(target=lambda: list(tqdm(items(), disable=True)), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10
+        frame = None
+        while time.monotonic() < deadline and (frame is None or frame.f_code.co_name != "wait_fed"):
+            frame = sys._current_frames().get(thread.ident)
+            time.sleep(0.001)
+        assert frame.f_code.co_name == "wait_fed"
+        assert any(f.f_globals.get("__name__", "").startswith("tqdm") for f in _callers(frame))
+        assert not interrupts.in_lock_code(frame)
+    finally:
+        stop.set()
+        thread.join()
+
+
+def _callers(frame):
+    while frame is not None:
+        yield frame
+        frame = frame.f_back
+
+
+def test_a_first_signal_taken_while_deferring_is_dropped_and_the_next_one_ends_the_run(signal_handlers):
+    handler = signal.getsignal(signal.SIGTERM)
+    with interrupts.signals_deferred():
+        handler(signal.SIGTERM, sys._getframe())  # as if it came while the handlers were swapped
+        interrupts.raise_pending()
+    assert nothing_held()  # dropped
+    with pytest.raises(KeyboardInterrupt):
+        signal.getsignal(signal.SIGINT)(signal.SIGINT, sys._getframe())
+
+
+def test_raising_a_held_signal_leaves_another_owners_alarm_armed(signal_handlers):
+    signal.signal(signal.SIGALRM, lambda signum, frame: None)  # someone else's SIGALRM
+    signal.setitimer(signal.ITIMER_REAL, 30)
+    with thread_blocked_in_a_queue() as frame:
+        deliver(signal.SIGTERM, frame)
+    with pytest.raises(Terminated):
+        interrupts.raise_pending()
+    assert signal.getitimer(signal.ITIMER_REAL)[0] > 0
 
 
 @pytest.mark.parametrize("signum,raised", [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)])
@@ -41,7 +95,7 @@ def test_a_signal_in_lock_code_is_held_until_the_main_threads_next_wait_loop(sig
 
 
 def test_a_held_signal_is_raised_by_the_timer_once_the_main_thread_left_lock_code(signal_handlers):
-    hold_back(signal.SIGHUP)
+    hold_back(signal.SIGHUP, retry_timer=True)
     with pytest.raises(Terminated) as caught:
         time.sleep(60)  # no waiting loop here: the retry timer raises it in this frame
     assert caught.value.signum == signal.SIGHUP

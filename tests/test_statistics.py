@@ -145,6 +145,8 @@ def test_wilcoxon_p_undefined_cases_are_blank():
     assert wilcoxon_p(x, x) is None  # every difference zero
     assert wilcoxon_p([], []) is None
     assert wilcoxon_p([np.nan, 1.0], [0.0, 0.0]) is None
+    with pytest.raises(ValueError, match="one series of steps each"):
+        wilcoxon_p(np.ones((3, 2)), np.zeros((3, 2)))  # not pooled into one test
 
 
 @pytest.mark.parametrize("seed", range(4))

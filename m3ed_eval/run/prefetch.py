@@ -24,6 +24,7 @@ def put_unless_stopped(q: queue.Queue, item, stop: threading.Event) -> bool:
             continue
         finally:
             interrupts.raise_pending()  # a signal held back from the queue's lock code
+    interrupts.raise_pending()  # stop.is_set() is lock code too
     return False
 
 
@@ -32,6 +33,7 @@ def join_interruptibly(thread: threading.Thread) -> None:
     while thread.is_alive():
         thread.join(timeout=_POLL_S)
         interrupts.raise_pending()
+    interrupts.raise_pending()  # is_alive() is lock code too
 
 
 class _Failure:
