@@ -116,7 +116,7 @@ WILCOXON_CASES = {
 
 
 @pytest.mark.parametrize("case", WILCOXON_CASES)
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=20, deadline=None)  # scipy takes ~0.17 s a sign-flip case
 @given(data=st.data())
 def test_wilcoxon_p_equals_scipys_and_writes_the_same_cell_in_every_branch(case, data):
     sizes, tied = WILCOXON_CASES[case]
