@@ -3,8 +3,9 @@
 # resolves, the bag tests again on the oldest rosbags allowed, and the oracle tests in their own venv.
 #
 # Three virtual environments under .venv-test/ (made once, refreshed on every call):
-#   main    pip install -e .  then the dev, plot and distributed extras (pytest, hypothesis, ruff,
-#           matplotlib, dask): nothing in them pins a runtime dependency, so the versions stay the user's
+#   main    pip install -e . with the dev, plot and distributed extras (pytest, hypothesis, ruff,
+#           matplotlib, dask) in one resolve: nothing in them pins a runtime dependency, so the
+#           versions are the ones a plain `pip install -e .` gets (show_env prints them)
 #   oldest  the same with rosbags at the lower bound pyproject.toml states
 #   oracles the test extra (ouster-sdk, octomap-python), which pins rosbags and click below the user's
 # Extra arguments go to every pytest call (for example -x or -k NAME). Each call spreads its tests over
@@ -39,7 +40,6 @@ print(re.search(r">=\s*([0-9][0-9.]*)", spec).group(1))
 PY
 )
 
-make_env main -e .
 make_env main -e '.[dev,plot,distributed]'
 # The other two environments install (one after the other: both build the same checkout) while
 # the main suite runs.

@@ -391,17 +391,10 @@ def apgame_eval(args, cache_dir):
                           env=env, timeout=600)  # fmt: skip
 
 
-def test_first_run_notes_the_compile_once_and_later_runs_do_not(make_synth, tmp_path):
+def test_bad_input_compiles_nothing_and_shows_no_compile_note(tmp_path):
+    """On an empty cache, bad input is still one line on stderr, without the note. (That a first
+    run shows the note once and a later one not: tests/run/test_compile_helper.py, whose runs compile.)"""
     cache = tmp_path / "numba cache"
     cache.mkdir()
-    data, _ = make_synth(tmp_path, "tiny", scans=2, mode="512x10", beams=16, seed=1, scene="flat")
-    # Bad input compiles nothing: still one line on stderr, and no note.
     bad = apgame_eval(["-q", "run", tmp_path / "absent_data.h5", "--out", tmp_path / "bad"], cache)
     assert bad.returncode == 2 and len(bad.stderr.splitlines()) == 1 and NOTE not in bad.stderr, bad.stderr
-    run = ["-q", "run", data, "--rays", 16, "--max-range", 15, "--noise", "none"]
-    first = apgame_eval([*run, "--out", tmp_path / "first"], cache)
-    assert first.returncode == 0, first.stderr
-    assert first.stderr.splitlines().count(NOTE) == 1 and first.stderr.count("compiling") == 1, first.stderr
-    assert list(cache.rglob("gains.realized_from_record-*.nbi")), "numba wrote no index for the realized gain"
-    second = apgame_eval([*run, "--out", tmp_path / "second"], cache)
-    assert second.returncode == 0 and "compiling" not in second.stderr, second.stderr

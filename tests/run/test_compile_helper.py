@@ -62,8 +62,14 @@ def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monk
     compiled = json.loads(done.stdout.splitlines()[-1])
     assert compiled, "the run compiled nothing: the decoder at least is the run's own"
     assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
-    # the helper alone does not make the cache read as filled: the run still says it compiles
-    assert kernel_cache.COMPILING_NOTE in done.stderr, done.stderr
+    # the helper alone does not make the cache read as filled: the run still says it compiles, once
+    assert done.stderr.count(kernel_cache.COMPILING_NOTE) == 1, done.stderr
+    assert list((tmp_path / "cache").rglob("gains.realized_from_record-*.nbi")), "no index for the realized gain"
+    later = subprocess.run(  # a later run, on the cache these two filled, says nothing of compiling
+        [sys.executable, "-m", "m3ed_eval.cli", *run[:-1], str(tmp_path / "later")],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert later.returncode == 0 and "compiling" not in later.stderr, later.stderr
 
 
 def test_helper_args_follow_the_map_options_and_the_passes_share():
