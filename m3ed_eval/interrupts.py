@@ -18,6 +18,8 @@ from .errors import Terminated
 
 ENDING_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 RETRY_S = 0.005
+# the longest single wait of the main thread's waiting loops (raise_pending() between two waits)
+WAIT_POLL_S = 0.1
 # Packages whose Python code holds a lock across bytecodes (a Condition's wait, a Queue's get, tqdm's
 # pair of write locks): a signal found running any of their frames is held back.
 LOCK_KEEPING_PACKAGES = frozenset({"threading", "queue", "concurrent", "multiprocessing", "tqdm"})

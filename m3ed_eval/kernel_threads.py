@@ -16,7 +16,6 @@ _lock = threading.Lock()
 _cores: int | None = None  # the process's cores, when set (a batch worker's share)
 _pool: ThreadPoolExecutor | None = None
 MAX_POOL_THREADS = 64
-_POLL_S = 0.1  # how often a wait for the kernel threads looks for a signal held back
 
 
 def cores() -> int:
@@ -75,7 +74,7 @@ def _wait_all(futures) -> None:
     interrupted = None
     while True:
         try:
-            done = not wait(futures, timeout=_POLL_S).not_done
+            done = not wait(futures, timeout=interrupts.WAIT_POLL_S).not_done
             interrupts.raise_pending()  # a signal held back from the futures' lock code
             if done:
                 break

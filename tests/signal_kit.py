@@ -17,19 +17,24 @@ def thread_blocked_in_a_queue():
     q: queue.Queue = queue.Queue()
     thread = threading.Thread(target=q.get, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 10
-    frame = None
-    while time.monotonic() < deadline:
-        frame = sys._current_frames().get(thread.ident)
-        if frame is not None and frame.f_code.co_name == "wait":
-            break
-        time.sleep(0.001)
-    assert frame.f_code.co_name == "wait" and frame.f_globals["__name__"] == "threading"
+    frame = innermost_frame_once_in(thread, "wait")
+    assert frame.f_globals["__name__"] == "threading"
     try:
         yield frame
     finally:
         q.put(None)
         thread.join()
+
+
+def innermost_frame_once_in(thread, function_name: str, timeout_s: float = 10):
+    """`thread`'s innermost frame, once it runs the function of that name (asserted within timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    frame = None
+    while time.monotonic() < deadline and (frame is None or frame.f_code.co_name != function_name):
+        time.sleep(0.001)
+        frame = sys._current_frames().get(thread.ident)
+    assert frame is not None and frame.f_code.co_name == function_name, frame
+    return frame
 
 
 def deliver(signum, frame) -> None:

@@ -8,7 +8,7 @@ import time
 import types
 
 import pytest
-from signal_kit import deliver, hold_back, nothing_held, thread_blocked_in_a_queue
+from signal_kit import hold_back, innermost_frame_once_in, nothing_held, thread_blocked_in_a_queue
 from tqdm import tqdm
 
 from m3ed_eval import interrupts
@@ -35,12 +35,7 @@ def test_our_code_run_inside_a_loop_over_tqdm_is_not_lock_code():
     thread = threading.Thread(target=lambda: list(tqdm(items(), disable=True)), daemon=True)
     thread.start()
     try:
-        deadline = time.monotonic() + 10
-        frame = None
-        while time.monotonic() < deadline and (frame is None or frame.f_code.co_name != "wait_fed"):
-            frame = sys._current_frames().get(thread.ident)
-            time.sleep(0.001)
-        assert frame.f_code.co_name == "wait_fed"
+        frame = innermost_frame_once_in(thread, "wait_fed")
         assert any(f.f_globals.get("__name__", "").startswith("tqdm") for f in _callers(frame))
         assert not interrupts.in_lock_code(frame)
     finally:
@@ -67,8 +62,7 @@ def test_a_first_signal_taken_while_deferring_is_dropped_and_the_next_one_ends_t
 def test_raising_a_held_signal_leaves_another_owners_alarm_armed(signal_handlers):
     signal.signal(signal.SIGALRM, lambda signum, frame: None)  # someone else's SIGALRM
     signal.setitimer(signal.ITIMER_REAL, 30)
-    with thread_blocked_in_a_queue() as frame:
-        deliver(signal.SIGTERM, frame)
+    hold_back(signal.SIGTERM, retry_timer=True)  # the retry timer is not ours to use here
     with pytest.raises(Terminated):
         interrupts.raise_pending()
     assert signal.getitimer(signal.ITIMER_REAL)[0] > 0

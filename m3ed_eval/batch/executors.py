@@ -12,7 +12,6 @@ from ..errors import InputError, RunFailed
 from .manifest import Job
 
 EXECUTORS = ("local", "dask")
-POLL_S = 0.1  # how often the batch process, waiting for its jobs, looks for a signal held back
 
 
 def _one_line(text: str) -> str:
@@ -76,7 +75,7 @@ def _process_pool(jobs, n_jobs, scheduler):
             order = {future: i for i, future in enumerate(futures)}
             running = set(futures)
             while running:  # short waits: a signal held back from the futures' lock code is raised between them
-                done, running = wait(running, timeout=POLL_S, return_when=FIRST_COMPLETED)
+                done, running = wait(running, timeout=interrupts.WAIT_POLL_S, return_when=FIRST_COMPLETED)
                 interrupts.raise_pending()
                 for future in sorted(done, key=order.get):
                     yield futures[future], _future_result(futures[future], future.result)
@@ -167,7 +166,7 @@ def _dask(jobs, n_jobs, scheduler):
                 while not finished.is_empty():
                     batch = finished.next_batch(block=False)
                     if not batch:
-                        time.sleep(POLL_S)
+                        time.sleep(interrupts.WAIT_POLL_S)
                         interrupts.raise_pending()
                     for future in batch:
                         yield futures[future], _future_result(futures[future], future.result)
