@@ -7,11 +7,13 @@ that reads or writes bags is a `rosbag` test, run again against the oldest rosba
 
 from __future__ import annotations
 
+import ast
 import inspect
 import os
 import re
 import signal
 import threading
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
@@ -37,11 +39,31 @@ BAG_MODULES = ("test_rosbag", "test_source")
 _BAG_WORD = re.compile(r"\bbag|_bag\b|bag_kit")
 
 
+_function_sources: dict[str, dict[int, str]] = {}  # file -> first line (decorators included) -> source
+
+
+def _source(function) -> str:
+    """A test function's source, decorators included, from its file parsed once: inspect.getsource
+    tokenizes the file anew for each of the ~1,200 tests, seconds of every worker's collection."""
+    code = inspect.unwrap(function).__code__
+    if code.co_filename not in _function_sources:
+        text = Path(code.co_filename).read_text(encoding="utf-8")
+        lines = text.splitlines()
+        spans = {}
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                first = min([node.lineno, *(d.lineno for d in node.decorator_list)])
+                spans[first] = "\n".join(lines[first - 1 : node.end_lineno])
+        _function_sources[code.co_filename] = spans
+    found = _function_sources[code.co_filename].get(code.co_firstlineno)
+    return found if found is not None else inspect.getsource(function)
+
+
 def _touches_bags(item) -> bool:
     if item.path.stem in BAG_MODULES:
         return True
     try:
-        return bool(_BAG_WORD.search(inspect.getsource(item.function)))
+        return bool(_BAG_WORD.search(_source(item.function)))
     except (OSError, TypeError):
         return False
 

@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # The whole check, one command: lint, the main suite on the versions a plain `pip install -e .`
-# resolves, the bag tests again on the oldest rosbags allowed, and the oracle tests in their own venv.
+# resolves, then the oracle tests and every bag test again on the oldest rosbags allowed.
 #
-# Three virtual environments under .venv-test/ (made once, refreshed on every call):
-#   main    pip install -e . with the dev, plot and distributed extras (pytest, hypothesis, ruff,
-#           matplotlib, dask) in one resolve: nothing in them pins a runtime dependency, so the
-#           versions are the ones a plain `pip install -e .` gets (show_env prints them)
-#   oldest  the same with rosbags at the lower bound pyproject.toml states
-#   oracles the test extra (ouster-sdk, octomap-python), which pins rosbags and click below the user's
+# Two virtual environments:
+#   main     the one this script runs in, when this checkout is installed in it (as CI's `pip install -e .`
+#            leaves it), else .venv-test/main made with `pip install -e .`. The dev, plot and distributed
+#            extras' requirements (pytest, hypothesis, ruff, pandas, matplotlib, dask) are added without
+#            reinstalling the project: nothing in them pins a runtime dependency, so the versions are the
+#            ones a plain `pip install -e .` gets (show_env prints them)
+#   oracles  .venv-test/oracles: the test extra (ouster-sdk, octomap-python, kiss-icp) with rosbags at the
+#            lower bound pyproject.toml states; ouster-sdk pins rosbags and click below the user's, so it
+#            never shares the main environment, and the oldest rosbags costs no third one
 # Extra arguments go to every pytest call (for example -x or -k NAME). Each call spreads its tests over
 # one worker per core (pytest-xdist, JOBS=1 for one process), since most tests are one thread each;
 # a worker that runs out of tests takes some of the other's (worksteal), so no core idles at the end.
@@ -17,61 +20,89 @@ ROOT=.venv-test
 JOBS=${JOBS:-$(nproc)}
 PYTHON=${PYTHON:-python3}
 mkdir -p "$ROOT"
+SECONDS=0
 
-make_env() {  # make_env NAME PIP-ARGS...: a venv with the project installed as asked
-    local name=$1
+make_env() {  # make_env DIR PIP-ARGS...: a venv at DIR with the project installed as asked
+    local dir=$1
     shift
-    { [ -x "$ROOT/$name/bin/python" ] || "$PYTHON" -m venv "$ROOT/$name"; } &&
-        "$ROOT/$name/bin/python" -m pip install -q --upgrade pip &&
-        "$ROOT/$name/bin/python" -m pip install -q "$@"
+    { [ -x "$dir/bin/python" ] || "$PYTHON" -m venv "$dir"; } &&
+        "$dir/bin/python" -m pip install -q --upgrade pip &&
+        "$dir/bin/python" -m pip install -q "$@"
 }
 
-show_env() {  # show_env NAME: the versions this environment runs, then its whole pip freeze
-    local name=$1
-    echo "== environment $name: $("$ROOT/$name/bin/python" -m pip freeze | grep -iE '^(rosbags|click|numpy|numba|h5py)==' | tr '\n' ' ')"
-    "$ROOT/$name/bin/python" -m pip freeze | sed "s/^/   [$name] /"
+show_env() {  # show_env NAME DIR: the versions this environment runs, then its whole pip freeze
+    local name=$1 dir=$2
+    echo "== environment $name: $("$dir/bin/python" -m pip freeze | grep -iE '^(rosbags|click|numpy|numba|h5py)==' | tr '\n' ' ')"
+    "$dir/bin/python" -m pip freeze | sed "s/^/   [$name] /"
 }
 
-ROSBAGS_FLOOR=$("$PYTHON" - <<'PY'
-import re, tomllib
-deps = tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"]
-spec = next(d for d in deps if re.match(r"rosbags\b", d))
-print(re.search(r">=\s*([0-9][0-9.]*)", spec).group(1))
+took() {  # took WHAT: how long the check has run so far
+    echo "run_all.sh: $1 after $((SECONDS / 60)) min $((SECONDS % 60)) s"
+}
+
+# pyproject.toml's facts: rosbags' lower bound, and the requirements of the named extras
+pyproject() {
+    "$PYTHON" - "$@" <<'PY'
+import re, sys, tomllib
+project = tomllib.load(open("pyproject.toml", "rb"))["project"]
+if sys.argv[1] == "rosbags-floor":
+    spec = next(d for d in project["dependencies"] if re.match(r"rosbags\b", d))
+    print(re.search(r">=\s*([0-9][0-9.]*)", spec).group(1))
+else:
+    for extra in sys.argv[1:]:
+        print("\n".join(project["optional-dependencies"][extra]))
 PY
-)
+}
+ROSBAGS_FLOOR=$(pyproject rosbags-floor)
+mapfile -t MAIN_EXTRAS < <(pyproject dev plot distributed)
 
-make_env main -e '.[dev,plot,distributed]'
-# The other two environments install (one after the other: both build the same checkout) while
-# the main suite runs.
-rm -f "$ROOT"/*.rc
+# this checkout installed in the active virtual environment (isolated mode: the working directory
+# on sys.path would find the source whatever is installed)
+if [ -n "${VIRTUAL_ENV:-}" ] && "$VIRTUAL_ENV/bin/python" -I -c "
+import pathlib, sys, m3ed_eval
+sys.exit(pathlib.Path(m3ed_eval.__file__).resolve().parents[1] != pathlib.Path.cwd().resolve())" 2>/dev/null; then
+    MAIN=$VIRTUAL_ENV
+else
+    MAIN=$PWD/$ROOT/main
+    make_env "$MAIN" -e .
+fi
+
+# The oracle environment installs while the main one is readied and its suite runs.
+rm -f "$ROOT"/oracles.rc
 (
     set +e
-    make_env oldest -e '.[dev]' "rosbags==$ROSBAGS_FLOOR" >"$ROOT/oldest.log" 2>&1
-    echo $? >"$ROOT/oldest.rc"
-    make_env oracles -e '.[test]' >"$ROOT/oracles.log" 2>&1
+    make_env "$ROOT/oracles" -e '.[test]' "rosbags==$ROSBAGS_FLOOR" >"$ROOT/oracles.log" 2>&1
     echo $? >"$ROOT/oracles.rc"
 ) &
-show_env main
-"$ROOT/main/bin/ruff" check .
-"$ROOT/main/bin/ruff" format --check .
-# The kernels compile once here into numba's cache (cache=True), not once in every pytest worker at once.
+# The kernels compile once here into numba's cache (cache=True), not once in every pytest worker at
+# once; the run needs only the runtime dependencies, so it compiles while the extras install.
 WARM=$(mktemp -d)
-"$ROOT/main/bin/apgame-eval" -q synth "$WARM/warm" --scans 3 --mode 512x10 --beams 16 >/dev/null
-"$ROOT/main/bin/apgame-eval" -q run "$WARM/warm_data.h5" --rays 32 --max-range 15 --candidates 2 \
-    --expected fsmi,visible-entropy --learners baseline,apg,ogd,apg-ctx,apg-median --out "$WARM/run" >/dev/null
+(
+    "$MAIN/bin/apgame-eval" -q synth "$WARM/warm" --scans 3 --mode 512x10 --beams 16 >/dev/null &&
+        "$MAIN/bin/apgame-eval" -q run "$WARM/warm_data.h5" --rays 32 --max-range 15 --candidates 2 \
+            --expected fsmi,visible-entropy --learners baseline,apg,ogd,apg-ctx,apg-median --out "$WARM/run" >/dev/null
+) &
+WARM_PID=$!
+"$MAIN/bin/python" -m pip install -q "${MAIN_EXTRAS[@]}"
+if ! wait "$WARM_PID"; then
+    echo "run_all.sh: the run that compiles the kernels failed" >&2
+    exit 1
+fi
 rm -rf "$WARM"
-PATH="$PWD/$ROOT/main/bin:$PATH" "$ROOT/main/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m "not oracle" "$@"
+show_env main "$MAIN"
+took "main environment ready"
+"$MAIN/bin/ruff" check .
+"$MAIN/bin/ruff" format --check .
+PATH="$MAIN/bin:$PATH" "$MAIN/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m "not oracle" "$@"
+took "main suite passed"
 
 wait
-for name in oldest oracles; do
-    if [ "$(cat "$ROOT/$name.rc")" != 0 ]; then
-        cat "$ROOT/$name.log"
-        echo "run_all.sh: could not make the $name environment" >&2
-        exit 1
-    fi
-done
-show_env oldest
-PATH="$PWD/$ROOT/oldest/bin:$PATH" "$ROOT/oldest/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m "rosbag and not oracle" "$@"
-show_env oracles
-PATH="$PWD/$ROOT/oracles/bin:$PATH" APGAME_ORACLES=required "$ROOT/oracles/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m oracle "$@"
-echo "run_all.sh: lint, main suite, oldest rosbags and oracles all passed"
+if [ "$(cat "$ROOT/oracles.rc")" != 0 ]; then
+    cat "$ROOT/oracles.log"
+    echo "run_all.sh: could not make the oracles environment" >&2
+    exit 1
+fi
+show_env oracles "$ROOT/oracles"
+PATH="$PWD/$ROOT/oracles/bin:$PATH" APGAME_ORACLES=required "$ROOT/oracles/bin/python" -m pytest -q -n "$JOBS" \
+    --dist worksteal -m "oracle or rosbag" "$@"
+took "lint, main suite, and the oracles and bags on the oldest rosbags all passed"

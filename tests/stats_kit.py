@@ -1,6 +1,14 @@
-"""Shared test kit: the statistics' references written out plainly, independent of scipy's."""
+"""Shared test kit: the statistics' references, written out plainly or (scipy's) imported on first use."""
 
 import numpy as np
+
+
+def scipy_wilcoxon(*args, **options):
+    """scipy.stats.wilcoxon, the oracle of our signed-rank p-values; imported when first called, since
+    importing scipy.stats costs each pytest worker's collection over a second."""
+    from scipy.stats import wilcoxon
+
+    return wilcoxon(*args, **options)
 
 
 def pava_reference(y, w):

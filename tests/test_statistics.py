@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.stats import wilcoxon
-from stats_kit import pava_reference
+from stats_kit import pava_reference, scipy_wilcoxon
 
 from m3ed_eval.outputs.csv_format import fmt_float
 from m3ed_eval.statistics import (
@@ -101,7 +100,7 @@ def test_wilcoxon_p_is_scipys_on_the_same_differences(n):
     gen = np.random.default_rng(n)
     base = gen.uniform(0, 1, n)
     learner = base + gen.normal(-0.05, 0.2, n)
-    expected = wilcoxon(learner - base).pvalue  # the one-sample form on the differences
+    expected = scipy_wilcoxon(learner - base).pvalue  # the one-sample form on the differences
     assert wilcoxon_p(learner, base) == pytest.approx(expected, rel=1e-12)
 
 
@@ -134,7 +133,7 @@ def test_wilcoxon_p_equals_scipys_and_writes_the_same_cell_in_every_branch(case,
         return
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        expected = float(wilcoxon(learner, base).pvalue)
+        expected = float(scipy_wilcoxon(learner, base).pvalue)
     got = wilcoxon_p(learner, base)
     assert got == pytest.approx(expected, rel=1e-12, abs=1e-300)
     assert fmt_float(got) == fmt_float(expected)  # the summary.csv cell

@@ -1,13 +1,13 @@
 """OccupancyMap(discretize=True) against OctoMap's own discretized insertion (octomap-python).
 
-The scans of test_mapping_octomap (planes and boxes, several origins) go into both with
+The scans of octomap_kit (planes and boxes, several origins) go into both with
 insertPointCloud(..., discretize=True): one ray per distinct end voxel, to its centre.
 """
 
 import numpy as np
 import pytest
+from octomap_kit import MAX_RANGE, RES, octomap_voxels, synthetic_scans, voxel_keys
 from oracles import octomap
-from test_mapping_octomap import MAX_RANGE, RES, octomap_voxels, synthetic_scans
 
 from m3ed_eval.mapping import OccupancyMap
 
@@ -25,12 +25,11 @@ def sensor_model(tree):
 
 @pytest.fixture(scope="module")
 def discretized_maps():
-    scans = synthetic_scans(n_scans=6, columns=2048)
     tree = octomap().OcTree(RES)
     ours = OccupancyMap(resolution=RES, max_range=MAX_RANGE, discretize=True, **sensor_model(tree))
     plain = OccupancyMap(resolution=RES, max_range=MAX_RANGE, **sensor_model(tree))
     rays = []
-    for origin, all_pts in scans:
+    for origin, all_pts in synthetic_scans(n_scans=6, columns=2048):
         # grazing rays along the scene's infinite planes end kilometres away; OctoMap's 16-bit keys
         # (+-6.5 km at 0.2 m) wrap there when it discretizes, sending rays to wrapped voxels near
         # the origin: both maps get the returns of the first 1 km, where OctoMap's keys are exact
@@ -53,11 +52,10 @@ def test_same_voxels_and_log_odds_as_octomap_discretized(discretized_maps):
     tree, ours, plain, _ = discretized_maps
     o_idx, o_val = octomap_voxels(tree)
     m_idx, _ = ours.known_voxels()
-    o_set = {tuple(k) for k in o_idx}
-    m_set = {tuple(k) for k in m_idx}
-    agreement = len(o_set & m_set) / len(o_set | m_set)
-    print(f"known voxels: octomap discretized {len(o_set)}, ours {len(m_set)}, identical set share {agreement:.6%}")
-    assert len(o_set) > 50_000
+    o_keys, m_keys = voxel_keys(o_idx), voxel_keys(m_idx)
+    agreement = len(np.intersect1d(o_keys, m_keys)) / len(np.union1d(o_keys, m_keys))
+    print(f"known voxels: octomap discretized {len(o_keys)}, ours {len(m_keys)}, identical set share {agreement:.6%}")
+    assert len(o_keys) > 50_000
     assert agreement == 1.0
     centers = (o_idx + 0.5) * RES
     same = np.mean(ours.log_odds(centers) == o_val.astype(np.float32))
@@ -67,5 +65,4 @@ def test_same_voxels_and_log_odds_as_octomap_discretized(discretized_maps):
     assert st["known"] == len(o_val)
     assert st["occupied"] == int(np.count_nonzero(o_val > 0))
     # the discretized map is another map than the plain insertion's: the mode is not a no-op
-    plain_set = {tuple(k) for k in plain.known_voxels()[0]}
-    assert len(plain_set ^ m_set) > 100
+    assert len(np.setxor1d(voxel_keys(plain.known_voxels()[0]), m_keys)) > 100

@@ -41,33 +41,44 @@ def _env(cache_dir, threads: int) -> dict:
     return dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir), NUMBA_NUM_THREADS=str(threads), PYTHONPATH=str(REPO))
 
 
-@pytest.mark.parametrize(
-    ("noise", "concurrently"),
-    [(["none"], False), (["none", "gaussian", "impulse"], True)],
-    ids=["one pass walking ahead on 2 threads", "three concurrent passes on 1 thread each"],
-)
-def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monkeypatch, noise, concurrently):
-    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)  # as the children's NUMBA_NUM_THREADS
+def _helper_then_run(cache_dir, noise: list[str], concurrently: bool, out) -> tuple[list[str], str]:
+    """The helper for a run of these passes, then the run on the cache it filled: the kernels the run
+    compiled, and its stderr."""
     config = RunConfig().replace(noise=noise).checked()
-    args = compile_helper.helper_args(config, concurrently)
-    env = _env(tmp_path / "cache", threads=2)
-    helper_command = [sys.executable, "-m", "m3ed_eval.compile_helper", *args, str(os.getpid())]
-    helper = subprocess.run(helper_command, env=env, timeout=600)
+    env = _env(cache_dir, threads=2)
+    helper_command = [
+        sys.executable,
+        "-m",
+        "m3ed_eval.compile_helper",
+        *compile_helper.helper_args(config, concurrently),
+    ]
+    helper = subprocess.run([*helper_command, str(os.getpid())], env=env, timeout=600)
     assert helper.returncode == 0
-    run = ["-q", "run", str(SAMPLE), "--stop", "3", "--noise", ",".join(noise), "--out", str(tmp_path / "out")]
+    run = ["-q", "run", str(SAMPLE), "--stop", "3", "--noise", ",".join(noise), "--out", str(out)]
     done = subprocess.run(
         [sys.executable, "-c", RUN_LISTING_COMPILES, *run], env=env, capture_output=True, text=True, timeout=600
     )
     assert done.returncode == 0, done.stderr
-    compiled = json.loads(done.stdout.splitlines()[-1])
+    return json.loads(done.stdout.splitlines()[-1]), done.stderr
+
+
+def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monkeypatch):
+    """Both pass layouts on one cache (a cold compile is the suite's dearest step): three concurrent
+    passes on 1 thread each first, then one pass walking ahead on 2 threads, whose helper must compile
+    what the first pair did not (the walk ahead's kernels, the 2-thread chunked calls)."""
+    monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)  # as the children's NUMBA_NUM_THREADS
+    cache = tmp_path / "cache"
+    compiled, stderr = _helper_then_run(cache, ["none", "gaussian", "impulse"], True, tmp_path / "three")
     assert compiled, "the run compiled nothing: the decoder at least is the run's own"
     assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
     # the helper alone does not make the cache read as filled: the run still says it compiles, once
-    assert done.stderr.count(kernel_cache.COMPILING_NOTE) == 1, done.stderr
-    assert list((tmp_path / "cache").rglob("gains.realized_from_record-*.nbi")), "no index for the realized gain"
-    later = subprocess.run(  # a later run, on the cache these two filled, says nothing of compiling
-        [sys.executable, "-m", "m3ed_eval.cli", *run[:-1], str(tmp_path / "later")],
-        env=env, capture_output=True, text=True, timeout=600,
+    assert stderr.count(kernel_cache.COMPILING_NOTE) == 1, stderr
+    assert list(cache.rglob("gains.realized_from_record-*.nbi")), "no index for the realized gain"
+    compiled, _ = _helper_then_run(cache, ["none"], False, tmp_path / "one")
+    assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
+    later = subprocess.run(  # a later run, on the cache these filled, says nothing of compiling
+        [sys.executable, "-m", "m3ed_eval.cli", "-q", "run", str(SAMPLE), "--stop", "3", "--out", str(tmp_path / "later")],
+        env=_env(cache, threads=2), capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert later.returncode == 0 and "compiling" not in later.stderr, later.stderr
 

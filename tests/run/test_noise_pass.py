@@ -5,8 +5,7 @@ fit written here reproduce the intervals, p-values and calibration from the per-
 import numpy as np
 import pytest
 from cli_helpers import read_csv
-from scipy.stats import wilcoxon
-from stats_kit import pava_reference
+from stats_kit import pava_reference, scipy_wilcoxon
 
 from m3ed_eval.config import RunConfig
 from m3ed_eval.pipeline import run_evaluation
@@ -59,7 +58,7 @@ def test_summary_intervals_and_p_values_follow_from_the_steps(view_run):
         assert float(row["reduction_ci_low"]) == pytest.approx(red[0], rel=1e-9, abs=1e-9)
         assert float(row["reduction_ci_high"]) == pytest.approx(red[1], rel=1e-9, abs=1e-9)
         if name != "baseline":
-            p = wilcoxon(errors[name] - errors["baseline"]).pvalue
+            p = scipy_wilcoxon(errors[name] - errors["baseline"]).pvalue
             assert float(row["wilcoxon_p"]) == pytest.approx(p, rel=1e-9)
     assert summary["baseline"]["wilcoxon_p"] == ""
     # hindsight at view level: its per-step errors are its view errors, so it gets an interval too
