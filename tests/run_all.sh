@@ -21,6 +21,7 @@ JOBS=${JOBS:-$(nproc)}
 PYTHON=${PYTHON:-python3}
 mkdir -p "$ROOT"
 SECONDS=0
+SELECTING=$(($# > 0))
 
 make_env() {  # make_env DIR PIP-ARGS...: a venv at DIR with the project installed as asked
     local dir=$1
@@ -34,6 +35,16 @@ show_env() {  # show_env NAME DIR: the versions this environment runs, then its 
     local name=$1 dir=$2
     echo "== environment $name: $("$dir/bin/python" -m pip freeze | grep -iE '^(rosbags|click|numpy|numba|h5py)==' | tr '\n' ' ')"
     "$dir/bin/python" -m pip freeze | sed "s/^/   [$name] /"
+}
+
+selected() {  # selected COMMAND...: a pytest call; with arguments given, one that matches none of its part's tests passes
+    local code=0
+    "$@" || code=$?
+    if [ "$code" = 5 ] && [ "$SELECTING" = 1 ]; then
+        echo "run_all.sh: no test of this part matches the arguments"
+        return 0
+    fi
+    return "$code"
 }
 
 took() {  # took WHAT: how long the check has run so far
@@ -93,7 +104,7 @@ show_env main "$MAIN"
 took "main environment ready"
 "$MAIN/bin/ruff" check .
 "$MAIN/bin/ruff" format --check .
-PATH="$MAIN/bin:$PATH" "$MAIN/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m "not oracle" "$@"
+PATH="$MAIN/bin:$PATH" selected "$MAIN/bin/python" -m pytest -q -n "$JOBS" --dist worksteal -m "not oracle" "$@"
 took "main suite passed"
 
 wait
@@ -103,6 +114,6 @@ if [ "$(cat "$ROOT/oracles.rc")" != 0 ]; then
     exit 1
 fi
 show_env oracles "$ROOT/oracles"
-PATH="$PWD/$ROOT/oracles/bin:$PATH" APGAME_ORACLES=required "$ROOT/oracles/bin/python" -m pytest -q -n "$JOBS" \
+PATH="$PWD/$ROOT/oracles/bin:$PATH" APGAME_ORACLES=required selected "$ROOT/oracles/bin/python" -m pytest -q -n "$JOBS" \
     --dist worksteal -m "oracle or rosbag" "$@"
 took "lint, main suite, and the oracles and bags on the oldest rosbags all passed"
