@@ -64,7 +64,7 @@ def _touches_bags(item) -> bool:
         return True
     try:
         return bool(_BAG_WORD.search(_source(item.function)))
-    except (OSError, TypeError):
+    except (OSError, TypeError, AttributeError):
         return False
 
 

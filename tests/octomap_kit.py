@@ -86,5 +86,7 @@ def octomap_voxels(tree):
 
 def voxel_keys(indices):
     """One int64 per voxel index row (|index| < 2**20), for set operations in numpy."""
-    shifted = np.asarray(indices, dtype=np.int64) + (1 << 20)
+    indices = np.asarray(indices, dtype=np.int64)
+    assert len(indices) == 0 or np.abs(indices).max() < 1 << 20, "voxel indices beyond the keys' range"
+    shifted = indices + (1 << 20)
     return (shifted[:, 0] << 42) | (shifted[:, 1] << 21) | shifted[:, 2]

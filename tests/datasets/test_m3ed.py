@@ -64,12 +64,13 @@ def test_column_poses_follow_the_closed_form_trajectory(synth_sequence):
 def test_points_land_on_the_scene_surfaces_only_with_deskew(synth_sequence):
     data_path, _ = synth_sequence
     scene = load_scene(data_path)
-    sweeps = 8  # of the 20: the scene's distance field takes ~0.3 s a sweep
-    err = surface_errors(M3EDDataset(data_path, stop=sweeps), scene)
-    assert len(err) > sweeps * 30_000
+    # every third of the 20 sweeps, the last one included: the scene's distance field takes ~0.3 s a sweep
+    picked = dict(start=1, step=3)
+    err = surface_errors(M3EDDataset(data_path, **picked), scene)
+    assert len(err) > 7 * 30_000
     assert np.percentile(err, 95) < 0.005 and err.max() < 0.02
     # Driving at 5 m/s and yawing, one pose per sweep misplaces points by decimetres.
-    err_no_deskew = surface_errors(M3EDDataset(data_path, stop=sweeps, deskew=False), scene)
+    err_no_deskew = surface_errors(M3EDDataset(data_path, **picked, deskew=False), scene)
     assert np.percentile(err_no_deskew, 95) > 0.05
 
 

@@ -1,7 +1,8 @@
 """compile_helper: after the helper a run compiles none of the map's kernels; a run ends its helper.
 
 Each child process gets NUMBA_CACHE_DIR set to a folder of the test's own, empty at first, so that what
-it compiles does not depend on what the package's __pycache__ holds.
+it compiles does not depend on what the package's __pycache__ holds (the two pass layouts' runs share
+one such folder: see the test).
 """
 
 import json
@@ -65,7 +66,10 @@ def _helper_then_run(cache_dir, noise: list[str], concurrently: bool, out) -> tu
 def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monkeypatch):
     """Both pass layouts on one cache (a cold compile is the suite's dearest step): three concurrent
     passes on 1 thread each first, then one pass walking ahead on 2 threads, whose helper must compile
-    what the first pair did not (the walk ahead's kernels, the 2-thread chunked calls)."""
+    what the first pair did not (the walk ahead's dry-run kernels and the 2-thread chunked calls: six
+    kernels, measured). So the second layout is checked for those six only; a kernel both layouts use
+    that its helper skipped would go unseen (both helpers call integrate_small_scans, which
+    integrates the first scan and probes as any pass does)."""
     monkeypatch.setattr("m3ed_eval.kernel_threads.cores", lambda: 2)  # as the children's NUMBA_NUM_THREADS
     cache = tmp_path / "cache"
     compiled, stderr = _helper_then_run(cache, ["none", "gaussian", "impulse"], True, tmp_path / "three")
