@@ -116,7 +116,9 @@ WARM=$(mktemp -d)
 ) &
 WARM_PID=$!
 # held to the versions installed so far: the extras must not change what a plain install resolved
-"$MAIN/bin/python" -m pip freeze --exclude-editable >"$ROOT/main-constraints.txt"
+# (name==version lines only: pip takes no link, such as a package installed from a path, as a constraint)
+installed=$("$MAIN/bin/python" -m pip freeze --exclude-editable)
+grep -E '^[A-Za-z0-9._-]+==' <<<"$installed" >"$ROOT/main-constraints.txt" || true
 if ! "$MAIN/bin/python" -m pip install -q -c "$ROOT/main-constraints.txt" "${MAIN_EXTRAS[@]}"; then
     echo "run_all.sh: the dev, plot and distributed extras need other versions than $MAIN has" >&2
     exit 1
