@@ -18,7 +18,8 @@ from .errors import Terminated
 
 ENDING_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 RETRY_S = 0.005
-# the longest single wait of the main thread's waiting loops (raise_pending() between two waits)
+# the longest single wait of a waiting loop: between two, the main thread raises a held signal
+# (raise_pending()) and any thread looks whether its run has stopped
 WAIT_POLL_S = 0.1
 # Packages whose Python code holds a lock across bytecodes (a Condition's wait, a Queue's get, tqdm's
 # pair of write locks): a signal found running any of their frames is held back.

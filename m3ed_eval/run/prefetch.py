@@ -11,14 +11,13 @@ import threading
 from .. import interrupts
 
 _END = object()
-_POLL_S = 0.1  # how often a blocked side looks whether the other side has stopped
 
 
 def put_unless_stopped(q: queue.Queue, item, stop: threading.Event) -> bool:
     """Put `item` on the bounded queue `q`, waiting for room while `stop` is not set; False if it was."""
     while not stop.is_set():
         try:
-            q.put(item, timeout=_POLL_S)
+            q.put(item, timeout=interrupts.WAIT_POLL_S)
             return True
         except queue.Full:
             continue
@@ -31,7 +30,7 @@ def put_unless_stopped(q: queue.Queue, item, stop: threading.Event) -> bool:
 def join_interruptibly(thread: threading.Thread) -> None:
     """Wait for `thread` in short joins, so that Ctrl-C reaches the waiting (main) thread."""
     while thread.is_alive():
-        thread.join(timeout=_POLL_S)
+        thread.join(timeout=interrupts.WAIT_POLL_S)
         interrupts.raise_pending()
     interrupts.raise_pending()  # is_alive() is lock code too
 
@@ -83,7 +82,7 @@ class Prefetcher:
     def __next__(self):
         while True:
             try:
-                item = self._queue.get(timeout=_POLL_S)
+                item = self._queue.get(timeout=interrupts.WAIT_POLL_S)
             except queue.Empty:
                 if not self._thread.is_alive() and self._queue.empty():
                     raise StopIteration from None
@@ -107,7 +106,7 @@ class Prefetcher:
                     self._queue.get_nowait()
             except queue.Empty:
                 pass
-            self._thread.join(timeout=_POLL_S)
+            self._thread.join(timeout=interrupts.WAIT_POLL_S)
 
     def __enter__(self):
         return self

@@ -33,7 +33,7 @@ class PassWorker:
         try:
             while not self.stop.is_set():
                 try:
-                    item = self.queue.get(timeout=0.1)
+                    item = self.queue.get(timeout=interrupts.WAIT_POLL_S)
                 except queue.Empty:
                     continue
                 if item is None:
