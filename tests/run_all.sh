@@ -44,9 +44,10 @@ make_env() {  # make_env DIR PIP-ARGS...: a venv at DIR with the project install
 }
 
 show_env() {  # show_env NAME DIR: the versions this environment runs, then its whole pip freeze
-    local name=$1 dir=$2
-    echo "== environment $name: $("$dir/bin/python" -m pip freeze | grep -iE '^(rosbags|click|numpy|numba|h5py)==' | tr '\n' ' ')"
-    "$dir/bin/python" -m pip freeze | sed "s/^/   [$name] /"
+    local name=$1 freeze
+    freeze=$("$2/bin/python" -m pip freeze)
+    echo "== environment $name: $(grep -iE '^(rosbags|click|numpy|numba|h5py)==' <<<"$freeze" | tr '\n' ' ')"
+    sed "s/^/   [$name] /" <<<"$freeze"
 }
 
 selected() {  # selected COMMAND...: a pytest call; with arguments given, one that matches none of its part's tests passes

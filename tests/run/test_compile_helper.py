@@ -42,20 +42,22 @@ def _env(cache_dir, threads: int) -> dict:
     return dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir), NUMBA_NUM_THREADS=str(threads), PYTHONPATH=str(REPO))
 
 
+def _sample_run(out, *options) -> list[str]:
+    """The CLI arguments of a 3-scan run of the committed sample into `out`."""
+    return ["-q", "run", str(SAMPLE), "--stop", "3", *options, "--out", str(out)]
+
+
 def _helper_then_run(cache_dir, noise: list[str], concurrently: bool, out) -> tuple[list[str], str]:
     """The helper for a run of these passes, then the run on the cache it filled: the kernels the run
     compiled, and its stderr."""
     config = RunConfig().replace(noise=noise).checked()
     env = _env(cache_dir, threads=2)
-    helper_command = [
-        sys.executable,
-        "-m",
-        "m3ed_eval.compile_helper",
-        *compile_helper.helper_args(config, concurrently),
-    ]
-    helper = subprocess.run([*helper_command, str(os.getpid())], env=env, timeout=600)
+    args = compile_helper.helper_args(config, concurrently)
+    helper = subprocess.run(
+        [sys.executable, "-m", "m3ed_eval.compile_helper", *args, str(os.getpid())], env=env, timeout=600
+    )
     assert helper.returncode == 0
-    run = ["-q", "run", str(SAMPLE), "--stop", "3", "--noise", ",".join(noise), "--out", str(out)]
+    run = _sample_run(out, "--noise", ",".join(noise))
     done = subprocess.run(
         [sys.executable, "-c", RUN_LISTING_COMPILES, *run], env=env, capture_output=True, text=True, timeout=600
     )
@@ -81,7 +83,7 @@ def test_after_the_helper_a_run_compiles_none_of_the_maps_kernels(tmp_path, monk
     compiled, _ = _helper_then_run(cache, ["none"], False, tmp_path / "one")
     assert [k for k in compiled if k.startswith("m3ed_eval.mapping.")] == []
     later = subprocess.run(  # a later run, on the cache these filled, says nothing of compiling
-        [sys.executable, "-m", "m3ed_eval.cli", "-q", "run", str(SAMPLE), "--stop", "3", "--out", str(tmp_path / "later")],
+        [sys.executable, "-m", "m3ed_eval.cli", *_sample_run(tmp_path / "later")],
         env=_env(cache, threads=2), capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert later.returncode == 0 and "compiling" not in later.stderr, later.stderr
