@@ -21,7 +21,7 @@ from .metrics import (  # lived here before
     summary_rows,
 )
 from .outputs.files import RUN_CHOICES, RUN_STEPS, RUN_SUMMARY, RUN_TIMING
-from .statistics import BOOTSTRAP_BLOCK_STEPS, BOOTSTRAP_RESAMPLES
+from .statistics import BOOTSTRAP_BLOCK_STEPS, BOOTSTRAP_MIN_BLOCKS, BOOTSTRAP_RESAMPLES
 
 __all__ = [
     "CALIBRATION",
@@ -174,7 +174,7 @@ SUMMARY_TAIL = _columns(
     ),
 )
 _BOOTSTRAP = (
-    f"moving-block bootstrap over steps, blocks of {BOOTSTRAP_BLOCK_STEPS} scans, {BOOTSTRAP_RESAMPLES:,} resamples"
+    f"circular block bootstrap over steps, blocks of {BOOTSTRAP_BLOCK_STEPS} scans, {BOOTSTRAP_RESAMPLES:,} resamples"
 )
 # after the run parameters, so that the columns before them stay as they were
 SUMMARY_STATS = _columns(
@@ -183,7 +183,7 @@ SUMMARY_STATS = _columns(
         float,
         "gain",
         f"lower end of the 95% interval of mae ({_BOOTSTRAP}, seeded by --seed); blank under "
-        f"{BOOTSTRAP_BLOCK_STEPS} steps and for hindsight at ray level",
+        f"{BOOTSTRAP_MIN_BLOCKS * BOOTSTRAP_BLOCK_STEPS} steps and for hindsight at ray level",
     ),
     ("mae_ci_high", float, "gain", "upper end of the 95% interval of mae"),
     (
@@ -301,7 +301,13 @@ TIMING = _columns(
 TIMING_COLUMNS = tuple(c.name for c in TIMING)
 
 OFFSETS = _columns(
-    ("learner", str, "", "apg or ogd"),
+    (
+        "learner",
+        str,
+        "",
+        "the offset learner: apg, ogd or apg-median, and each of them per other --expected formula "
+        "(apg@unknown, ...); apg-ctx, whose cells are split by its context, has no rows",
+    ),
     ("s", int, "", "position in the planning horizon, 0 .. horizon-1"),
     ("bin", int, "", "bin of the expected gain, 0 .. bins-1"),
     ("bin_low", float, "gain", "lower edge of the bin, bin * beta / bins"),
@@ -473,14 +479,19 @@ def outputs_markdown() -> str:
         *_table(SUMMARY_BASE),
         "",
         f"Then the run parameters, repeated on every row, each of its option's type: {params}.",
-        "Then, last:",
+        "Then:",
         "",
         *_table(SUMMARY_TAIL),
         "",
+        "Then how sure each number is (the statistics of each learner's per-step series; docs/method.md,",
+        '"How sure each number is"):',
+        "",
+        *_table(SUMMARY_STATS),
+        "",
         "With `--candidates H` (and only then, so that a run without keeps its files as they were) the",
-        "choice columns follow the ones above, `candidates` (`--candidates`) ends the parameters, and a",
-        "row `random` per noise type gives the uniform pick's choice_regret and hit_rate (its other",
-        "cells blank); the hindsight row leaves them blank.",
+        "choice columns follow the ones above, then `candidates` (`--candidates`) comes last, and a row",
+        "`random` per noise type gives the uniform pick's choice_regret and hit_rate (its other cells",
+        "blank); the hindsight row leaves them blank.",
         "",
         *_table(CHOICE_SUMMARY),
         "",
@@ -492,10 +503,6 @@ def outputs_markdown() -> str:
         '("Choosing among the next recorded views").',
         "",
         *_table(CHOICES),
-        "",
-        "Then how sure each number is (the statistics of each learner's per-step series, see the README):",
-        "",
-        *_table(SUMMARY_STATS),
         "",
         "## offsets_<noise>.csv",
         "",

@@ -1,4 +1,4 @@
-"""How sure each number of a run is: moving-block bootstrap intervals, paired Wilcoxon p-values and
+"""How sure each number of a run is: circular block bootstrap intervals, paired Wilcoxon p-values and
 the calibration of the view estimates (isotonic reliability curve, MSE = MCB - DSC + UNC). Maths only.
 
 Every function takes per-step series (float arrays, one value per scored step) and returns a result
@@ -17,6 +17,7 @@ import numpy as np
 
 __all__ = [
     "BOOTSTRAP_BLOCK_STEPS",
+    "BOOTSTRAP_MIN_BLOCKS",
     "BOOTSTRAP_RESAMPLES",
     "BOOTSTRAP_STREAM",
     "INTERVAL_LEVEL",
@@ -30,6 +31,9 @@ __all__ = [
 ]
 
 BOOTSTRAP_BLOCK_STEPS = 10  # scans per block: the gains of nearby scans of a drive are correlated
+# blocks a segment needs for an interval: with fewer, the resamples share most of their steps and the
+# interval is far too narrow (docs/method.md: 95% intervals covered the mean 72% of the time at 2 blocks)
+BOOTSTRAP_MIN_BLOCKS = 5
 BOOTSTRAP_RESAMPLES = 2000
 INTERVAL_LEVEL = 0.95
 # SeedSequence([*seeds, BOOTSTRAP_STREAM]): two entries (a run) never meet the noise and ray streams'
@@ -85,28 +89,30 @@ def bootstrap_generator(seeds) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence(entropy)))
 
 
-def _block_sums(values: np.ndarray, length: int) -> np.ndarray:
-    """(series, starts): the sum of each series over every window of `length` steps."""
-    return np.lib.stride_tricks.sliding_window_view(values, length, axis=1).sum(axis=2)
+def _circular_window_sums(values: np.ndarray, length: int) -> np.ndarray:
+    """(series, n): the sum of each series over the `length` steps from every start, wrapping past the end."""
+    wrapped = np.concatenate([values, values[:, : length - 1]], axis=1)
+    return np.lib.stride_tricks.sliding_window_view(wrapped, length, axis=1).sum(axis=2)
 
 
 def _segment_resample_sums(values, block, resamples, rng) -> np.ndarray:
-    """(series, resamples): sums of `resamples` moving-block resamples of one segment's steps.
+    """(series, resamples): sums of `resamples` circular block resamples of one segment's n steps.
 
     A resample is ceil(n / block) blocks of `block` consecutive steps, each starting uniformly at
-    0 .. n - block, concatenated and cut to n steps (the last block keeps its first steps). The
-    starts come as rng.integers(0, n - block + 1, size=(resamples, blocks)), drawn in row chunks
-    (the same numbers as one draw).
+    0 .. n - 1 and wrapping past the last step to the first (Politis and Romano's circular blocks:
+    every step is drawn equally often, so the resampled means centre on the mean), concatenated and
+    cut to n steps (the last block keeps its first steps). The starts come as
+    rng.integers(0, n, size=(resamples, blocks)), drawn in row chunks (the same numbers as one draw).
     """
     n = values.shape[1]
     blocks = -(-n // block)
     tail = n - (blocks - 1) * block
-    whole, last = _block_sums(values, block), _block_sums(values, tail)
+    whole, last = _circular_window_sums(values, block), _circular_window_sums(values, tail)
     chunk = max(1, _GATHER_BUDGET // (blocks * values.shape[0]))
     sums = np.empty((values.shape[0], resamples))
     for first in range(0, resamples, chunk):
         rows = min(chunk, resamples - first)
-        starts = rng.integers(0, n - block + 1, size=(rows, blocks))
+        starts = rng.integers(0, n, size=(rows, blocks))
         sums[:, first : first + rows] = whole[:, starts[:, :-1]].sum(axis=2) + last[:, starts[:, -1]]
     return sums
 
@@ -120,13 +126,14 @@ def block_bootstrap(
     level: float = INTERVAL_LEVEL,
     segments=None,
 ) -> BootstrapIntervals:
-    """Moving-block bootstrap percentile intervals of each series' mean over steps, and of its reduction
-    against `baseline` (the same resampled steps for every series: a paired interval).
+    """Circular block bootstrap percentile intervals of each series' mean over steps, and of its
+    reduction against `baseline` (the same resampled steps for every series: a paired interval).
 
     `series`: name -> per-step values, all of one length. `segments` (lengths adding up to it) marks
     independent stretches (a batch's seeds, one after the other): each is resampled by its own blocks,
-    in order, and the resampled steps pooled. Blank intervals when a segment is shorter than one block
-    or a statistic is undefined (a baseline mean of 0, a name without a baseline).
+    in order, and the resampled steps pooled. Blank intervals when a segment is shorter than
+    BOOTSTRAP_MIN_BLOCKS blocks or a statistic is undefined (a baseline mean of 0, a name without a
+    baseline).
     """
     names = list(series)
     values = np.array([np.asarray(series[n], dtype=np.float64) for n in names]).reshape(len(names), -1)
@@ -135,7 +142,7 @@ def block_bootstrap(
     if sum(segments) != total:
         raise ValueError(f"segments of {sum(segments)} steps for series of {total}")
     blank = {n: Interval() for n in names}
-    if not names or min(segments, default=0) < block_steps or not np.isfinite(values).all():
+    if not names or min(segments, default=0) < BOOTSTRAP_MIN_BLOCKS * block_steps or not np.isfinite(values).all():
         return BootstrapIntervals(blank, dict(blank), resamples, block_steps)
     rng = bootstrap_generator(seeds)
     sums = np.zeros((len(names), resamples))

@@ -20,14 +20,19 @@ from m3ed_eval.statistics import (
 )
 
 
+def _circular_block(values, start, block):
+    """`block` consecutive steps from `start`, wrapping from the last step to the first."""
+    return values[(start + np.arange(block)) % values.size]
+
+
 def _direct_means(values, block, resamples, rng):
-    """Each resample built by hand: blocks of consecutive steps concatenated, cut to n, averaged."""
+    """Each resample built by hand: circular blocks of consecutive steps concatenated, cut to n, averaged."""
     n = values.size
     blocks = -(-n // block)
-    starts = rng.integers(0, n - block + 1, size=(resamples, blocks))
+    starts = rng.integers(0, n, size=(resamples, blocks))
     means = []
     for row in starts:
-        steps = np.concatenate([values[s : s + block] for s in row])[:n]
+        steps = np.concatenate([_circular_block(values, s, block) for s in row])[:n]
         means.append(np.mean(steps))
     return np.array(means)
 
@@ -36,7 +41,7 @@ def _rng(seeds):
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([*seeds, BOOTSTRAP_STREAM])))
 
 
-@pytest.mark.parametrize("n", [10, 37, 250])
+@pytest.mark.parametrize("n", [50, 57, 250])
 def test_block_bootstrap_matches_a_direct_resampling_loop(n):
     gen = np.random.default_rng(n)
     base = gen.gamma(2.0, 0.05, n)
@@ -45,10 +50,12 @@ def test_block_bootstrap_matches_a_direct_resampling_loop(n):
     # the loop: one generator, the starts drawn for all resamples at once, the same blocks for both
     rng = _rng((7,))
     blocks = -(-n // 10)
-    starts = rng.integers(0, n - 10 + 1, size=(300, blocks))
+    starts = rng.integers(0, n, size=(300, blocks))
     by_hand = {}
     for name, values in (("baseline", base), ("apg", learner)):
-        by_hand[name] = np.array([np.mean(np.concatenate([values[s : s + 10] for s in row])[:n]) for row in starts])
+        by_hand[name] = np.array(
+            [np.mean(np.concatenate([_circular_block(values, s, 10) for s in row])[:n]) for row in starts]
+        )
     for name in ("baseline", "apg"):
         low, high = np.quantile(by_hand[name], [0.025, 0.975])
         assert result.mean[name].low == pytest.approx(low, rel=1e-12)
@@ -63,22 +70,41 @@ def test_block_bootstrap_matches_a_direct_resampling_loop(n):
 
 def test_block_bootstrap_segments_resample_each_segment_with_its_own_blocks():
     gen = np.random.default_rng(3)
-    parts = [gen.uniform(0, 1, 23), gen.uniform(0, 2, 41)]
-    result = block_bootstrap({"baseline": np.concatenate(parts)}, seeds=(1, 2), resamples=200, segments=[23, 41])
+    parts = [gen.uniform(0, 1, 53), gen.uniform(0, 2, 71)]
+    result = block_bootstrap({"baseline": np.concatenate(parts)}, seeds=(1, 2), resamples=200, segments=[53, 71])
     rng = _rng((1, 2))
     sums = np.zeros(200)
     for part in parts:  # segment after segment, each with its own starts from the one generator
         sums += _direct_means(part, 10, 200, rng) * part.size
-    low, high = np.quantile(sums / 64, [0.025, 0.975])
+    low, high = np.quantile(sums / 124, [0.025, 0.975])
     assert result.mean["baseline"].low == pytest.approx(low, rel=1e-12)
     assert result.mean["baseline"].high == pytest.approx(high, rel=1e-12)
 
 
-@pytest.mark.parametrize("n", [0, 1, 9])
-def test_block_bootstrap_of_fewer_steps_than_a_block_is_blank(n):
-    result = block_bootstrap({"baseline": np.ones(n), "apg": np.ones(n) / 2})
+@pytest.mark.parametrize("n", [0, 1, 9, 10, 20, 49])
+def test_block_bootstrap_of_fewer_steps_than_five_blocks_is_blank(n):
+    result = block_bootstrap({"baseline": np.arange(n) + 1.0, "apg": np.ones(n) / 2})
     for intervals in (result.mean, result.reduction):
         assert all(iv.low is None and iv.high is None for iv in intervals.values())
+
+
+def test_block_bootstrap_of_a_segment_under_five_blocks_is_blank():
+    gen = np.random.default_rng(8)
+    result = block_bootstrap({"baseline": gen.uniform(0, 1, 120)}, segments=[80, 40])
+    assert result.mean["baseline"].low is None
+
+
+def test_block_bootstrap_draws_every_step_equally_often():
+    # circular blocks: over all n starts each step is in exactly `block` windows, so the mean of the
+    # resampled means converges on the series' mean (closed form), even for a steep trend, where
+    # blocks that stop at the last step draw the first and last steps less often
+    values = np.linspace(1.0, 0.0, 55) ** 3
+    rng = _rng((0,))
+    means = _direct_means(values, 10, 20000, rng)
+    # 20,000 resamples: the Monte Carlo error of their mean is below 1e-3 of the series' spread
+    assert np.mean(means) == pytest.approx(values.mean(), abs=2e-3)
+    result = block_bootstrap({"baseline": values}, seeds=(0,))
+    assert result.mean["baseline"].low < values.mean() < result.mean["baseline"].high
 
 
 def test_block_bootstrap_is_the_same_twice_and_changes_with_the_seed():
@@ -89,7 +115,7 @@ def test_block_bootstrap_is_the_same_twice_and_changes_with_the_seed():
 
 
 def test_block_bootstrap_zero_baseline_gives_a_blank_reduction():
-    result = block_bootstrap({"baseline": np.zeros(30), "apg": np.ones(30)})
+    result = block_bootstrap({"baseline": np.zeros(60), "apg": np.ones(60)})
     assert result.reduction["apg"] == result.reduction["baseline"]
     assert result.reduction["apg"].low is None
     assert result.mean["apg"].low == 1.0 and result.mean["apg"].high == 1.0

@@ -688,7 +688,7 @@ def test_pooled_interval_resamples_each_seed_by_its_own_blocks(tmp_path):
 
     gen = np.random.default_rng(11)
     series = []
-    for n in (23, 31):
+    for n in (53, 61):
         base = gen.gamma(2.0, 0.1, n)
         series.append({"baseline": base, "apg": base * gen.uniform(0.5, 1.0, n)})
     jobs = [_fake_job(tmp_path / f"seed{k}", k + 3, s, mcb=0.1 * (k + 1)) for k, s in enumerate(series)]
@@ -698,10 +698,11 @@ def test_pooled_interval_resamples_each_seed_by_its_own_blocks(tmp_path):
     sums = {"baseline": np.zeros(2000), "apg": np.zeros(2000)}
     for s in series:
         n = s["baseline"].size
-        starts = rng.integers(0, n - 10 + 1, size=(2000, -(-n // 10)))
+        starts = rng.integers(0, n, size=(2000, -(-n // 10)))
         for name, values in s.items():
-            sums[name] += [np.concatenate([values[b : b + 10] for b in row])[:n].sum() for row in starts]
-    means = {name: total / 54 for name, total in sums.items()}
+            # circular blocks: 10 steps from each start, wrapping from the last step to the first
+            sums[name] += [np.concatenate([values[(b + np.arange(10)) % n] for b in row])[:n].sum() for row in starts]
+    means = {name: total / 114 for name, total in sums.items()}
     for name in ("baseline", "apg"):
         low, high = np.quantile(means[name], [0.025, 0.975])
         assert rows[name]["mae_ci_low"] == pytest.approx(low, rel=1e-12)
@@ -714,7 +715,7 @@ def test_pooled_interval_resamples_each_seed_by_its_own_blocks(tmp_path):
     assert rows["apg"]["mcb_std"] == pytest.approx(statistics.stdev([1.1, 1.2]), rel=1e-9)
 
 
-def test_pooled_interval_is_blank_when_a_seed_is_shorter_than_a_block(batch_run):
+def test_pooled_interval_is_blank_when_a_seed_is_shorter_than_five_blocks(batch_run):
     _, out = batch_run  # 6-scan sequences
     for row in read_csv(out / "batch_summary.csv"):
         assert [row[c] for c in ("mae_ci_low", "mae_ci_high", "reduction_ci_low", "reduction_ci_high")] == [""] * 4

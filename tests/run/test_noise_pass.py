@@ -1,5 +1,5 @@
 """What a pass adds to summary.csv and calibration_<noise>.csv (issue 18 items 4 and 5), checked against
-the run's own steps.csv: a block-resampling loop, scipy's Wilcoxon test and a pool-adjacent-violators
+the run's own steps.csv: a circular block-resampling loop, scipy's Wilcoxon test and a pool-adjacent-violators
 fit written here reproduce the intervals, p-values and calibration from the per-step columns."""
 
 import numpy as np
@@ -12,7 +12,7 @@ from m3ed_eval.pipeline import run_evaluation
 from m3ed_eval.statistics import BOOTSTRAP_STREAM
 
 LEARNERS = ("baseline", "apg", "ogd", "hindsight")
-SCANS = 24
+SCANS = 50  # the fewest scans that get intervals (5 blocks of 10)
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +44,9 @@ def test_summary_intervals_and_p_values_follow_from_the_steps(view_run):
     errors = {name: _column(steps, f"error_{name}") for name in ("baseline", "apg", "ogd")}
     # the loop: SeedSequence([--seed, stream]), all starts in one draw, each resample built by hand
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([5, BOOTSTRAP_STREAM])))
-    starts = rng.integers(0, n - 10 + 1, size=(2000, -(-n // 10)))
-    means = {
-        name: np.array([np.concatenate([e[s : s + 10] for s in row])[:n].mean() for row in starts])
+    starts = rng.integers(0, n, size=(2000, -(-n // 10)))
+    means = {  # circular blocks: 10 steps from each start, wrapping from the last step to the first
+        name: np.array([np.concatenate([e[(s + np.arange(10)) % n] for s in row])[:n].mean() for row in starts])
         for name, e in errors.items()
     }
     for name in errors:
@@ -117,7 +117,7 @@ def test_a_run_shorter_than_one_block_leaves_the_intervals_blank(sequence, tmp_p
 
 
 def test_ray_level_intervals_cover_the_online_learners_and_leave_hindsight_blank(sequence, tmp_path):
-    out = _run(sequence, tmp_path / "ray", level="ray", stop=12)
+    out = _run(sequence, tmp_path / "ray", level="ray")
     summary = {r["learner"]: r for r in read_csv(out / "summary.csv")}
     steps = read_csv(out / "steps.csv")
     for name in ("baseline", "apg", "ogd"):
