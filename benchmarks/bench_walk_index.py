@@ -26,8 +26,10 @@ MAX_STEPS = 100_000
 
 
 @njit(cache=True, nogil=True)
-def walk_grid(origins, ends, res, inv_res, lo, n, meta, bits, scan_id):
+def walk_grid(rays, res, lo, n, meta, bits, scan_id):
     """Today's bookkeeping: cell and bit from the key at every step. Returns the steps."""
+    origins, ends = rays
+    inv_res = 1 / res
     bx0, by0, bz0 = lo[0], lo[1], lo[2]
     nx, ny, nz = np.uint64(n[0]), np.uint64(n[1]), np.uint64(n[2])
     stamp_hi = np.int64(scan_id) << 32
@@ -84,8 +86,12 @@ def linear_index(key, lo, x_bits, y_bits):
 
 
 @njit(cache=True, nogil=True)
-def walk_linear(origins, ends, res, inv_res, lo, x_bits, y_bits, meta, bits, scan_id):
-    """The same steps on the linear index (every ray inside the grid: no bounds test). Returns the steps."""
+def walk_linear(rays, res, lo, field_bits, meta, bits, scan_id):
+    """The same steps on the linear index (every ray inside the grid: no bounds test); field_bits:
+    the x and y cell counts' log2. Returns the steps."""
+    origins, ends = rays
+    inv_res = 1 / res
+    x_bits, y_bits = field_bits
     mx = np.int64(7) | (((np.int64(1) << x_bits) - 1) << 9)
     my = (np.int64(7) << 3) | (((np.int64(1) << y_bits) - 1) << (9 + x_bits))
     mz = ~(mx | my)
@@ -186,10 +192,10 @@ def main():
     print("repeat  grid ms  ns/step  linear ms  ns/step  grid/linear")
     for r in range(1, args.repeats + 1):  # the first includes compiling (empty cache)
         t = time.perf_counter()
-        steps_g = walk_grid(origins, ends, res, 1 / res, lo, n, meta_g, bits_g, r)
+        steps_g = walk_grid((origins, ends), res, lo, n, meta_g, bits_g, r)
         t_g = time.perf_counter() - t
         t = time.perf_counter()
-        steps_l = walk_linear(origins, ends, res, 1 / res, lo, x_bits, y_bits, meta_l, bits_l, r)
+        steps_l = walk_linear((origins, ends), res, lo, (x_bits, y_bits), meta_l, bits_l, r)
         t_l = time.perf_counter() - t
         assert steps_g == steps_l
         print(

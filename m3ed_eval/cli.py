@@ -13,7 +13,7 @@ import traceback
 import click
 
 from . import __version__, interrupts
-from .errors import ApgameError, InputError, RunFailed, Terminated, printable
+from .errors import ApgameError, InputError, OptionError, RunFailed, Terminated, printable
 
 
 def _show_version(ctx: click.Context, _param, value: bool) -> None:
@@ -288,7 +288,7 @@ Examples:
 @click.option(
     "--serial-passes",
     is_flag=True,
-    help="Run the noise passes in one thread, one scan at a time each (same files; slower).",
+    help="Run the noise passes in one thread, one scan at a time each (same files).",
 )
 @run_options
 @click.pass_context
@@ -308,8 +308,9 @@ def run(
     from .pipeline import default_out_dir, describe_skips, run_evaluation
     from .table import format_choice_table, format_table, table_titles
 
+    from_file = set()
     if config_file is not None:
-        data, options = _with_config_file(ctx, config_file, data, options)
+        data, options, from_file = _with_config_file(ctx, config_file, data, options)
     if data is None:
         raise click.UsageError("Missing argument 'DATA' (or --config with a run's config.json).", ctx=ctx)
     if resume_dir is not None:
@@ -320,10 +321,17 @@ def run(
         out_dir = resume_dir
     if out_dir is None:
         out_dir = default_out_dir  # out/<dataset name>, once the data is open
+    try:
+        config = RunConfig.from_options(**options).checked()
+    except OptionError as exc:
+        if exc.option not in from_file:
+            raise
+        # the value came from the file, not a flag the user typed: name the file and its key
+        raise InputError(f"{config_file}: {exc.option} = {exc.value!r}: expected {exc.expected}") from None
     with compiling_note():  # a note, not progress: printed with --quiet too
         result = run_evaluation(
             data,
-            RunConfig.from_options(**options),
+            config,
             out_dir,
             quiet=ctx.obj["quiet"],
             overwrite=overwrite,
@@ -347,15 +355,16 @@ def run(
 
 
 def _with_config_file(ctx: click.Context, config_file: str, data: str | None, options: dict) -> tuple:
-    """(DATA, run options) with those of --config FILE taken where the command line gave none."""
+    """(DATA, run options, the names of the options taken from the file) with those of --config FILE
+    taken where the command line gave none."""
     from click.core import ParameterSource
 
     from .config import options_from_file
 
     from_file, file_data = options_from_file(config_file)
     unset = (ParameterSource.DEFAULT, ParameterSource.DEFAULT_MAP)
-    merged = {**options, **{k: v for k, v in from_file.items() if ctx.get_parameter_source(k) in unset}}
-    return (data if data is not None else file_data), merged
+    taken = {k: v for k, v in from_file.items() if ctx.get_parameter_source(k) in unset}
+    return (data if data is not None else file_data), {**options, **taken}, set(taken)
 
 
 def _run_outputs(out) -> list[str]:
@@ -540,7 +549,7 @@ def compare(folders, metric: str, csv_path: str | None, latex_path: str | None) 
 
 
 @cli.command()
-@click.argument("bag", type=click.Path(path_type=str))
+@click.argument("bag", metavar="RECORDING", type=click.Path(path_type=str))
 @click.argument("out_prefix", type=click.Path(path_type=str))
 @bag_options
 @click.option(
@@ -548,13 +557,14 @@ def compare(folders, metric: str, csv_path: str | None, latex_path: str | None) 
     "pose_path",
     type=click.Path(path_type=str),
     default=None,
-    help="M3ED pose_gt.h5 file instead of the bag's poses.",
+    help="Pose file: M3ED pose h5, TUM or KITTI text. Bags: instead of the pose topic; pcaps: required; "
+    "KITTI folders: instead of poses.txt.",
 )
 @click.option("--overwrite", is_flag=True, help=OVERWRITE_M3ED_HELP)
 @click.pass_context
 def convert(ctx, bag: str, out_prefix: str, metadata: str | None, overwrite: bool, **bag_options) -> None:
-    """Convert an Ouster packet bag, pcap or OSF recording, or a KITTI folder (with --metadata of the
-    sensor that took its clouds), to OUT_PREFIX_data.h5 + OUT_PREFIX_pose_gt.h5 (M3ED layout)."""
+    """Convert RECORDING, an Ouster packet bag, pcap or OSF recording, or a KITTI folder (with --metadata
+    of the sensor that took its clouds), to OUT_PREFIX_data.h5 + OUT_PREFIX_pose_gt.h5 (M3ED layout)."""
     from pathlib import Path
 
     from .datasets import is_capture

@@ -113,7 +113,7 @@ class SourceOptions(_Section):
     metadata: str | None = option(
         None,
         "Bags and pcaps: Ouster metadata JSON file (pcaps: <stem>.json beside it); "
-        "convert of a KITTI folder: the sensor that took its clouds.",
+        "KITTI folders, convert only: the sensor that took its clouds.",
         kind="path",
         bag=True,
     )

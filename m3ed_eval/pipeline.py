@@ -30,7 +30,7 @@ from .interrupts import signals_deferred
 from .limits import CLOUD_PIXELS, GB, MIN_MAP_GB, PREFETCH_DEPTH, MemoryPlan
 from .outputs.folder import claim, hold_folder, provenance
 from .outputs.read import RunResult
-from .outputs.write import check_writable
+from .outputs.write import check_writable, created_folders, remove_empty_folders
 from .progress import progress
 from .run import NoisePass, Prefetcher, RunOutputs, ScanStream, config_document, describe_skips
 from .run.workers import (
@@ -139,17 +139,22 @@ def _open_and_evaluate(data_path, config, out_dir, quiet, warn, overwrite, comma
     out = Path(out_dir(ds.name) if callable(out_dir) else out_dir)
     if resume:
         require_checkpoint(out)  # before the folder is made
+    made = created_folders(out)
     out = check_writable(out)
-    with hold_folder(out):  # one run at a time in a folder
-        keeps_state = resume or config.output.checkpoint_every > 0
-        files = [file_identity(p) for p in ds.input_files()] if keeps_state else []
-        identity = RunIdentity(str(data_path), flat, files, provenance(command_line))
-        checkpoint = load_checkpoint(out, identity) if resume else None
-        if checkpoint is None:
-            claim(out, flat, data_path, overwrite)  # no stale summary vouches for new steps
-        else:
-            identity.provenance = _resumed_provenance(checkpoint, identity.provenance)
-        return _evaluate(_Run(ds, config, out, data_path, checkpoint, identity, quiet, warn, concurrently, plan))
+    try:
+        with hold_folder(out):  # one run at a time in a folder
+            keeps_state = resume or config.output.checkpoint_every > 0
+            files = [file_identity(p) for p in ds.input_files()] if keeps_state else []
+            identity = RunIdentity(str(data_path), flat, files, provenance(command_line))
+            checkpoint = load_checkpoint(out, identity) if resume else None
+            if checkpoint is None:
+                claim(out, flat, data_path, overwrite)  # no stale summary vouches for new steps
+            else:
+                identity.provenance = _resumed_provenance(checkpoint, identity.provenance)
+            return _evaluate(_Run(ds, config, out, data_path, checkpoint, identity, quiet, warn, concurrently, plan))
+    except InputError:
+        remove_empty_folders(made)  # bad input writes nothing, not even the folder
+        raise
 
 
 @dataclass

@@ -28,6 +28,8 @@ __all__ = [
     "RowSpool",
     "SpaceReserve",
     "check_writable",
+    "created_folders",
+    "remove_empty_folders",
     "write_csv_atomic",
     "write_json_atomic",
     "write_npz_atomic",
@@ -46,6 +48,25 @@ def check_writable(out_dir: str | Path) -> Path:
     except OSError as exc:
         raise InputError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     return out
+
+
+def created_folders(out_dir: str | Path) -> list[Path]:
+    """The folders that creating `out_dir` would make, deepest first (empty when it exists)."""
+    missing, folder = [], Path(out_dir).absolute()
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    return missing
+
+
+def remove_empty_folders(folders) -> None:
+    """Remove those of `folders` (deepest first) that are still empty: a run stopped by bad input
+    leaves no folder it made behind. A folder something else wrote into meanwhile stays."""
+    for folder in folders:
+        try:
+            os.rmdir(folder)
+        except OSError:
+            return
 
 
 def _write_failed(path, exc: OSError, what: str = "write failed", kept: str = "") -> OutputWriteError:

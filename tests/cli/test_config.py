@@ -195,6 +195,9 @@ def _too_big(path):
     [
         ("a.toml", lambda p: p.write_text("rays = 8\ncolour = 'red'\n"), "unknown key 'colour'"),
         ("a.toml", lambda p: p.write_text("rays = 'many'\n"), "rays = 'many': expected an integer"),
+        # well typed but out of range: checked with the other options, still named by file and key
+        ("a.toml", lambda p: p.write_text("rays = 0\n"), "rays = 0: expected an integer in [1,"),
+        ("a.toml", lambda p: p.write_text("max_range = -2.0\n"), "max_range = -2.0: expected"),
         ("a.toml", lambda p: p.write_text("noise = 3\n"), "noise = 3: expected a name"),
         ("a.toml", lambda p: p.write_text("seeds = [1, 2]\n"), "a run takes one seed"),
         ("a.toml", lambda p: p.write_text("seed = 1\nseeds = [2]\n"), "either seed or seeds"),
@@ -232,6 +235,17 @@ def test_a_bad_config_file_is_one_line_naming_it_and_nothing_is_written(
     lines = err.splitlines()
     assert code == 2 and stdout == "" and len(lines) == 1, err
     assert lines[0].startswith(f"apgame-eval: error: {path}: ") and needle in lines[0], err
+    assert not out.exists()
+
+
+def test_a_bad_flag_beside_a_config_file_is_named_as_the_flag(synth_sequence, tmp_path, capsys):
+    data, _ = synth_sequence
+    (tmp_path / "options.toml").write_text("rays = 0\n")
+    out = tmp_path / "out"
+    code, _, err = cli(
+        ["run", str(data), "--config", str(tmp_path / "options.toml"), "--rays", "-3", "--out", str(out)], capsys
+    )
+    assert code == 2 and err.startswith("apgame-eval: error: --rays -3: expected"), err
     assert not out.exists()
 
 

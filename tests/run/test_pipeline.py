@@ -409,7 +409,7 @@ def test_a_run_with_no_scan_to_evaluate_is_bad_input_and_leaves_nothing(small_se
     with h5py.File(pose_path) as f:  # poses for the first 40 ms only: before the first sweep ends
         ts, Ln_T_L0 = f["ts"][:5], f["Ln_T_L0"][:5]
     write_pose_file(tmp_path / "short_pose_gt.h5", ts, Ln_T_L0)
-    out = tmp_path / "out"
+    out = tmp_path / "out" / "nested"  # neither folder exists: the run makes both, and removes both
     with pytest.raises(InputError, match=r"no scan could be evaluated \(7 outside pose table\)"):
         run_evaluation(
             data,
@@ -418,7 +418,8 @@ def test_a_run_with_no_scan_to_evaluate_is_bad_input_and_leaves_nothing(small_se
             quiet=True,
             warn=lambda m: None,
         )
-    assert list(out.iterdir()) == []
+    assert not (tmp_path / "out").exists()
+    out.mkdir(parents=True)  # a folder that was there before stays, empty
     with pytest.raises(InputError, match=r"0 scans selected"):
         run_evaluation(data, RunConfig.from_options(rays=16, start=50), out, quiet=True, warn=lambda m: None)
     assert list(out.iterdir()) == []
