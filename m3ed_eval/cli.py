@@ -193,14 +193,26 @@ def info(data: str, poses: str | None, deskew: bool, as_json: bool, metadata: st
         _echo_description(description)
 
 
-def _refuse_to_replace(out_prefix: str, overwrite: bool) -> None:
-    """An M3ED pair OUT_PREFIX_data.h5 / _pose_gt.h5 already there is kept unless --overwrite
-    (InputError naming the files, before anything is read or written)."""
+def _check_out_prefix(out_prefix: str, overwrite: bool) -> None:
+    """Before anything is read or written: OUT_PREFIX_data.h5 / _pose_gt.h5 can be written, and an M3ED
+    pair already there is kept unless --overwrite (InputError naming the path otherwise)."""
+    import os
     from pathlib import Path
 
     from .datasets.m3ed import DATA_SUFFIX, POSE_SUFFIX
 
-    there = [f"{out_prefix}{suffix}" for suffix in (DATA_SUFFIX, POSE_SUFFIX) if Path(f"{out_prefix}{suffix}").exists()]
+    targets = [Path(f"{out_prefix}{suffix}") for suffix in (DATA_SUFFIX, POSE_SUFFIX)]
+    folder = targets[0].parent
+    while not folder.exists() and folder != folder.parent:  # the folders the writer would make
+        folder = folder.parent
+    if not folder.is_dir():
+        raise InputError(f"{out_prefix}: {folder} is not a folder; choose another OUT_PREFIX")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{out_prefix}: cannot write in {folder} (permission denied)")
+    for path in targets:
+        if (path.exists() or path.is_symlink()) and not path.is_file():
+            raise InputError(f"{path}: exists and is not a regular file; choose another OUT_PREFIX")
+    there = [str(path) for path in targets if path.exists()]
     if there and not overwrite:
         verb = "exists" if len(there) == 1 else "exist"
         raise InputError(f"{' and '.join(there)} {verb}; pass --overwrite to replace, or choose another OUT_PREFIX")
@@ -242,7 +254,7 @@ def synth(ctx, out_prefix: str, overwrite: bool, beams: str, **scene_options) ->
     from .datasets.synth import synthesize
     from .progress import progress
 
-    _refuse_to_replace(out_prefix, overwrite)
+    _check_out_prefix(out_prefix, overwrite)
     quiet = ctx.obj.get("quiet", False)
     data_path, pose_path = synthesize(
         out_prefix,
@@ -573,7 +585,7 @@ def convert(ctx, bag: str, out_prefix: str, metadata: str | None, overwrite: boo
         raise InputError(f"{bag}: no such file or directory")
     from .datasets.kitti import convert_kitti_folder, is_kitti_folder
 
-    _refuse_to_replace(out_prefix, overwrite)
+    _check_out_prefix(out_prefix, overwrite)
     if is_kitti_folder(bag):
         quiet = ctx.obj.get("quiet", False)
         summary = convert_kitti_folder(bag, out_prefix, metadata_path=metadata, quiet=quiet, **bag_options)

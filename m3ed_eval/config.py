@@ -173,8 +173,8 @@ class MapOptions(_Section):
             else _finite(
                 "max_map_gb",
                 self.max_map_gb,
-                f"a memory budget >= {limits.MIN_MAP_GB} GB",
-                lambda x: x >= limits.MIN_MAP_GB,
+                f"a memory budget in [{limits.MIN_MAP_GB}, {limits.MAX_MAP_GB:.0e}] GB",
+                lambda x: limits.MIN_MAP_GB <= x <= limits.MAX_MAP_GB,
             )
         )
         return dataclasses.replace(

@@ -17,6 +17,7 @@ MIN_CANDIDATES, MAX_CANDIDATES = 2, 50
 MAX_LEARNER_CELLS = 10_000_000  # horizon x bins: each offset learner holds a few float64 per cell
 MAX_VOXELS_PER_RAY = 100_000  # --max-range / --resolution: the walk of one ray
 MIN_MAP_GB = 0.01  # the map's first pool and walk grids (a few MB) must fit
+MAX_MAP_GB = 1e9  # an exabyte: far above any machine, and its bytes still an int64
 # bag messages: the largest Ouster sweep is 2048 x 128 = 262,144 points, about 12 MB as a PointCloud2
 MAX_CLOUD_POINTS = 1 << 22
 MAX_MESSAGE_BYTES = 64 << 20

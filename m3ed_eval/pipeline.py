@@ -140,8 +140,8 @@ def _open_and_evaluate(data_path, config, out_dir, quiet, warn, overwrite, comma
     if resume:
         require_checkpoint(out)  # before the folder is made
     made = created_folders(out)
-    out = check_writable(out)
     try:
+        out = check_writable(out)
         with hold_folder(out):  # one run at a time in a folder
             keeps_state = resume or config.output.checkpoint_every > 0
             files = [file_identity(p) for p in ds.input_files()] if keeps_state else []

@@ -7,6 +7,7 @@ from __future__ import annotations
 import glob
 import itertools
 import os
+import re
 import stat
 import tomllib
 from dataclasses import dataclass, field
@@ -30,6 +31,9 @@ PATH_OPTIONS = tuple(spec.name for spec in option_specs() if spec.kind == "path"
 # temporary files of atomic writes.
 FAILURES_FILE, MANIFEST_COPY = "failures.csv", "manifest.toml"
 RESERVED_NAMES = (BATCH_SUMMARY, FAILURES_FILE, MANIFEST_COPY)
+# what a sequence's folder name may not hold: path separators, and control characters (NUL cannot
+# be in a file name at all; the others would drive a terminal showing the folder)
+_BAD_NAME = re.compile(r"[/\\\x00-\x1f\x7f-\x9f]")
 
 
 def _run_option_kinds() -> dict[str, str]:
@@ -260,8 +264,10 @@ def load_manifest(path) -> Manifest:
         paths = _data_paths(manifest, table, entry["data"])
         name = entry.get("name")
         if name is not None:
-            if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name in (".", ".."):
-                raise InputError(f"{manifest}: {table}: name = {name!r}: expected a folder name without slashes")
+            if not isinstance(name, str) or not name or name in (".", "..") or _BAD_NAME.search(name):
+                raise InputError(
+                    f"{manifest}: {table}: name = {name!r}: expected a folder name without slashes or control characters"
+                )
             if len(paths) > 1:
                 raise InputError(
                     f"{manifest}: {table}: name = {name!r} given but data matches {len(paths)} files; "

@@ -39,7 +39,9 @@ def number(path, line: int, column: str, text: str | None) -> float:
 
 
 def read_table(path, required=(), what: str = "a CSV file of apgame-eval") -> tuple[list[str], list[dict]]:
-    """(header, rows) of a CSV file; InputError when it cannot be read or lacks a `required` column."""
+    """(header, rows) of a CSV file; InputError when it cannot be read, lacks a `required` column or
+    has a row of another length than the header (every file of ours is a full table: a short row is a
+    cut or edited file, not blanks)."""
     path = Path(path)
     try:
         with open(path, newline="", encoding="utf-8") as fh:
@@ -51,6 +53,10 @@ def read_table(path, required=(), what: str = "a CSV file of apgame-eval") -> tu
     missing = [c for c in required if c not in header]
     if missing:
         raise InputError(f"{path}: not {what} (missing column(s) {', '.join(missing)})")
+    for line, row in enumerate(rows, start=2):
+        # DictReader files extra cells under None and fills missing ones with None
+        if None in row or None in row.values():
+            raise InputError(f"{path}: line {line}: expected {len(header)} cells, as the header has")
     return header, rows
 
 
@@ -192,8 +198,6 @@ def read_typed(path, required=()) -> tuple[list[str], list[dict]]:
     types = column_types(path.name, header)
     typed = []
     for line, row in enumerate(rows, start=2):
-        if None in row or None in row.values():
-            raise InputError(f"{path}: line {line}: expected {len(header)} cells, as the header has")
         values = {}
         for column in header:
             try:

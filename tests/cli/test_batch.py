@@ -142,6 +142,9 @@ def test_glob_over_several_files_and_single_seed_key(sequences):
         ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nnoise = ["none", "pink"]\n', ["pink"]),
         ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nseeds = [0, -1]\n', ["seeds"]),
         ('[[sequence]]\ndata = "seqs/*_data.h5"\nname = "both"\n', ["name", "2 files"]),
+        ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nname = "a/b"\n', ["name = 'a/b'", "without slashes"]),
+        ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nname = "a\\u0000b"\n', ["name = 'a\\x00b'", "control characters"]),
+        ('[[sequence]]\ndata = "seqs/alpha_data.h5"\nname = "a\\u001bb"\n', ["name = 'a\\x1bb'", "control characters"]),
         (
             '[[sequence]]\ndata = "seqs/alpha_data.h5"\n[[sequence]]\ndata = "seqs/a*_data.h5"\n',
             ["'alpha'", "already used"],

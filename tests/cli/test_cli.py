@@ -184,6 +184,24 @@ def test_convert_and_synth_refuse_to_replace_an_m3ed_pair_without_overwrite(tmp_
     assert code == 2 and f"{prefix}_data.h5 exists;" in err and "pose_gt" not in err
 
 
+@pytest.mark.parametrize("where", ["under_a_file", "data_is_a_folder", "poses_is_a_folder"])
+def test_convert_and_synth_refuse_an_out_prefix_they_cannot_write_before_any_work(tmp_path, capsys, where):
+    (tmp_path / "a_file").write_text("x")
+    prefix = tmp_path / "a_file" / "drive" if where == "under_a_file" else tmp_path / "drive"
+    if where != "under_a_file":
+        (tmp_path / f"drive{'_data.h5' if where == 'data_is_a_folder' else '_pose_gt.h5'}").mkdir()
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    bag = tmp_path / "drive.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n")  # never opened: the refusal comes first
+    for command in (["convert", str(bag), str(prefix)], ["synth", str(prefix), "--scans", "2", "--overwrite"]):
+        code, out, err = cli(command, capsys)
+        lines = err.splitlines()
+        assert code == 2 and out == "" and len(lines) == 1, err
+        expected = "is not a folder" if where == "under_a_file" else "is not a regular file"
+        assert lines[0].startswith("apgame-eval: error: ") and expected in lines[0], err
+        assert sorted(p.name for p in tmp_path.rglob("*") if p != bag) == before  # nothing written, nothing left
+
+
 def test_overwrite_replaces_the_pair(tmp_path, capsys, monkeypatch):
     import h5py
 

@@ -158,6 +158,9 @@ def test_default_out_is_out_slash_dataset_name(synth_sequence, tmp_path, monkeyp
         (["--bins", "0"], "--bins"),
         (["--beta", "0"], "--beta"),
         (["--beta", "-0.5"], "--beta"),
+        (["--max-map-gb", "0.001"], "--max-map-gb"),
+        # its bytes would not fit an integer: a budget this size is a typo, not a machine
+        (["--max-map-gb", "1e300"], "--max-map-gb"),
     ],
 )
 def test_bad_options_one_line_exit_2_nothing_written(synth_sequence, tmp_path, capsys, args, needle):

@@ -318,12 +318,8 @@ def test_infinite_cells_are_bad_input(tmp_path, capsys):
 
 def test_control_characters_reach_the_terminal_escaped(tmp_path, capsys):
     folder = _summary_folder(tmp_path, "dir\x1b]0;title\x07", [
-        ("seq\x1b[2J", "none\r", "baseline", "0.5"), ("seq\x1b[2J", "none\r", "apg\x9b", "0.25"),
+        ("seq\x1b[2J", "none\r", "baseline", "0.5", "true"), ("seq\x1b[2J", "none\r", "apg\x9b", "0.25", "false"),
     ], columns=("dataset", "noise", "learner", "mae", "complete"))  # fmt: skip
-    with open(folder / "summary.csv", "a", encoding="utf-8") as fh:
-        fh.write("")
-    text = (folder / "summary.csv").read_text(encoding="utf-8").replace("0.25\r\n", "0.25,false\r\n")
-    (folder / "summary.csv").write_text(text, encoding="utf-8")
     target = tmp_path / "out\x1b[1m.csv"
     code, out, err = cli(["compare", str(folder)], capsys)
     assert code == 0
@@ -334,6 +330,15 @@ def test_control_characters_reach_the_terminal_escaped(tmp_path, capsys):
     assert r"seq\x1b[2J" in out and r"apg\x9b" in out and r"dir\x1b]0;title\x07" in out
     assert r"dir\x1b]0;title\x07" in err  # the note on the cut-short run names the folder, escaped
     assert r"out\x1b[1m.csv" in out2
+
+
+@pytest.mark.parametrize("row", [("s", "none"), ("s", "none", "apg", "0.5", "extra")])
+def test_a_row_of_another_length_than_the_header_is_bad_input(tmp_path, capsys, row):
+    # a cut or edited file: its missing cells are not blanks, and its extra ones belong to no column
+    folder = _summary_folder(tmp_path, "cut", [("s", "none", "baseline", "0.5"), row])
+    code, out, err = cli(["compare", str(folder)], capsys)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert f"{folder / 'summary.csv'}: line 3: expected 4 cells, as the header has" in err
 
 
 def test_duplicate_rows_are_bad_input(tmp_path, capsys):

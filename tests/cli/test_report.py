@@ -304,7 +304,7 @@ def test_a_write_failure_names_the_file_and_keeps_what_was_whole(small_drive, tm
     assert f"{out}/{named} ({os.strerror(error)})" in err
     if code == 2:
         assert f"--out {out}: cannot write there" in err
-        assert not [p.name for p in out.iterdir()]  # no run file left
+        assert not out.exists()  # no run file left, nor the folder the run made
         return
     assert str(data) in err and "run stopped part-way" in err
     _assert_kept_whole(out, reference)
@@ -355,7 +355,7 @@ def test_a_disk_that_fills_up_at_any_point_ends_in_one_line_and_whole_files(smal
         assert "internal error" not in err and len(err.strip().splitlines()) <= 1, (size_kb, err)
         if rc == 2:
             assert f"--out {out}: cannot write there" in err and os.strerror(errno.ENOSPC) in err
-            assert not list(out.iterdir()), size_kb
+            assert not out.exists(), size_kb  # nothing left, nor the folder the run made
         elif rc == 1:
             assert f"{out}/" in err and f"write failed ({os.strerror(errno.ENOSPC)})" in err, err
             assert "summary.csv complete=false" in err, (size_kb, err)  # its room was kept from the start
