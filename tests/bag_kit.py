@@ -134,19 +134,22 @@ class Bag:
     def packet(self, topic, msgtype, t_ns, buf):
         self.write(topic, msgtype, t_ns, self.T[msgtype](buf=np.asarray(buf, dtype=np.uint8)))
 
-    def cloud(self, topic, t_us, frame, points: np.ndarray, datatypes: dict, bigendian=False, bag_t_us=None):
+    def cloud(
+        self, topic, t_us, frame, points: np.ndarray, datatypes: dict, bigendian=False, bag_t_us=None, damage=None
+    ):
         """points: a structured array (height, width) whose dtype carries offsets and itemsize;
-        stamped t_us, received at bag_t_us (default t_us)."""
+        stamped t_us, received at bag_t_us (default t_us). damage: {"offsets": {field: offset}}
+        moves fields, {"data_bytes": n} keeps the data's first n bytes (a message that contradicts
+        its own layout)."""
+        damage = damage or {}
         PointField = self.T["sensor_msgs/msg/PointField"]
         height, width = points.shape
-        fields = [
-            PointField(name=n, offset=points.dtype.fields[n][1], datatype=datatypes[n], count=1)
-            for n in points.dtype.names
-        ]
+        offsets = {n: points.dtype.fields[n][1] for n in points.dtype.names} | damage.get("offsets", {})
+        fields = [PointField(name=n, offset=offsets[n], datatype=datatypes[n], count=1) for n in points.dtype.names]
+        data = np.frombuffer(points.tobytes(), np.uint8)[: damage.get("data_bytes")]
         msg = self.T["sensor_msgs/msg/PointCloud2"](
             header=self.header(t_us, frame), height=height, width=width, fields=fields, is_bigendian=bigendian,
-            point_step=points.dtype.itemsize, row_step=points.dtype.itemsize * width,
-            data=np.frombuffer(points.tobytes(), np.uint8), is_dense=False,
+            point_step=points.dtype.itemsize, row_step=points.dtype.itemsize * width, data=data, is_dense=False,
         )  # fmt: skip
         self.write(topic, "sensor_msgs/msg/PointCloud2", (t_us if bag_t_us is None else bag_t_us) * 1000, msg)
 

@@ -32,7 +32,7 @@ from bag_kit import (
     write_cloud_bag,
     write_packet_bag,
 )
-from cli_helpers import cli
+from cli_helpers import cli, read_csv
 
 from m3ed_eval.datasets import open_dataset
 from m3ed_eval.datasets.m3ed import M3EDDataset, read_pose_table
@@ -765,3 +765,27 @@ def test_second_return_of_a_single_return_bag_is_refused_naming_it(tmp_path, syn
     assert str(err.value) == (
         f"{path}:{PACKET_TOPIC}: --return second needs an Ouster dual-return profile, but the recording holds LEGACY"
     )
+
+
+def test_a_damaged_cloud_after_the_first_is_skipped_and_counted_as_bad_cloud(tmp_path, capsys):
+    path = tmp_path / "damaged.bag"
+    rng = np.random.default_rng(11)
+    with Bag(path, "ros1") as bag:
+        for t_us in pose_times(T0_US - 50_000, T0_US + 700_000):
+            bag.odometry("/odom", t_us, motion(t_us)[0])
+        # cloud 2: a field past the end of a point; cloud 3: data cut short (fewer bytes than
+        # height x row_step); both contradict their own layout
+        damage = {2: {"offsets": {"x": 1000}}, 3: {"data_bytes": 5}}
+        for k in range(5):
+            t_us = T0_US + 100_000 * k
+            cloud, *_ = make_cloud("t", t_us, 1, 40, rng)
+            bag.cloud("/points", t_us, "os_sensor", cloud, LAYOUTS["t"][1], damage=damage.get(k))
+    ds = RosbagDataset(path)
+    assert [s.index for s in ds] == [0, 1, 4] and ds.skipped == {"bad_cloud": 2}
+    out = tmp_path / "out"
+    code, _, err = cli(
+        ["-q", "run", str(path), "--noise", "none", "--rays", "8", "--max-range", "20", "--out", str(out)], capsys
+    )
+    assert code == 0, err
+    rows = read_csv(out / "summary.csv")
+    assert {r["skip_reasons"] for r in rows} == {"bad_cloud=2"} and {r["steps"] for r in rows} == {"3"}

@@ -64,7 +64,9 @@ class RosbagDataset(PacketScans):
     that number; `len()` counts the selection (for packet bags after one pass over the packets,
     without decoding them). Skips are counted in `skipped`: "incomplete_sweep",
     "outside_pose_table", "empty_cloud" (no valid point, or width 0), "oversized_cloud" (over
-    limits.MAX_CLOUD_POINTS points, not read), "time_reversed" (a scan
+    limits.MAX_CLOUD_POINTS points, not read), "bad_cloud" (a cloud after the first that does not
+    decode or whose fields or data do not fit its layout; the first is checked when the bag is
+    opened, so a topic of unreadable clouds is refused up front), "time_reversed" (a scan
     starting before the previous one), and for packets "bad_packet" (a sweep that lost a
     malformed packet: wrong size or undecodable; such packets are dropped, never fatal, and
     counted in `bad_packets`) and the reasons of validation.check_sweep ("no_valid_columns",
@@ -347,13 +349,21 @@ class RosbagDataset(PacketScans):
 
     def _cloud_scans(self, reader):
         k = -1
-        for _, _, _, msg in iter_messages(reader, self.path, [self.lidar_topic]):
+        for _, _, _, msg in iter_messages(reader, self.path, [self.lidar_topic], skip_undecodable=True):
             k += 1
             if self._past_stop(k):
                 break
             if not self._selected(k):
                 continue
-            cloud = parse_cloud(msg, f"{self.path}:{self.lidar_topic} message {k}")
+            # the first cloud's layout was checked at open: a later message that does not decode or
+            # does not fit its own layout is a damaged message, skipped and counted as packets are
+            try:
+                cloud = None if msg is None else parse_cloud(msg, f"{self.path}:{self.lidar_topic} message {k}")
+            except InputError:
+                cloud = None
+            if cloud is None:
+                self._skip("bad_cloud")
+                continue
             if cloud.oversized:
                 self._skip("oversized_cloud")
                 continue
