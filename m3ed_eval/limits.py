@@ -238,3 +238,5 @@ MAX_MAP_IMAGE_SIDE = 4000  # cells of the map's top view along x or y (coarser c
 MAX_NPZ_MEMBERS = 64
 MAX_NPZ_VALUES = 50_000_000  # values of one array of rays_<noise>.npz (400 MB of float64)
 MAX_DRAWN_POSITIONS = 8  # horizon positions s drawn in the offsets figure (evenly spread over the horizon)
+# scan times, int64 microseconds, read within +-2**62 (any later sum of two stays in int64; ~146,000 years)
+MAX_TIME_US = 1 << 62

@@ -20,6 +20,7 @@ from ..limits import (
     MAX_FOLDER_SCANS,
     MAX_OFF_MODEL_SHARE,
     MAX_PLY_HEADER_BYTES,
+    MAX_TIME_US,
     MAX_TIMES_TEXT_BYTES,
 )
 from .pose_files import (
@@ -289,6 +290,13 @@ def read_times_us(path: Path) -> np.ndarray:
     if values.shape[1] != 1:
         raise InputError(f"{path}:{lines[0]}: {values.shape[1]} numbers; expected one time in seconds a line")
     ts_us = np.rint(values[:, 0] * 1e6)
+    far = np.nonzero(~(np.abs(ts_us) < MAX_TIME_US))[0]
+    if far.size:  # a run writes them as whole microseconds (steps.csv's t_us), an M3ED file as int64
+        k = int(far[0])
+        raise InputError(
+            f"{path}:{lines[k]}: time {values[k, 0]:.17g} s is beyond +-{MAX_TIME_US * 1e-6:.4g} s, "
+            "which microsecond stamps cannot hold"
+        )
     back = np.nonzero(np.diff(ts_us) <= 0)[0]
     if back.size:
         k = int(back[0]) + 1
@@ -571,7 +579,7 @@ def convert_kitti_folder(
     """
     from ..progress import progress
     from . import _refuse_bag_options
-    from .m3ed import MAX_TIME_US, M3EDWriter, write_pose_file
+    from .m3ed import M3EDWriter, write_pose_file
     from .ouster import MAX_METADATA_BYTES, encode_sweep, parse_metadata
     from .poses import invert_rigid
     from .source import read_bounded_text
@@ -586,10 +594,6 @@ def convert_kitti_folder(
             "model they were taken with; pass --metadata SENSOR.json (the Ouster metadata of that sensor)"
         )
     ds = KittiFolderDataset(path, pose_path=pose_path, extrinsic=extrinsic)
-    if np.abs(ds.ts_us).max() >= MAX_TIME_US:
-        raise InputError(
-            f"{ds.times_path}: times beyond +-{MAX_TIME_US * 1e-6:.4g} s, which M3ED's microsecond stamps cannot hold"
-        )
     metadata_path = Path(metadata_path)
     text = read_bounded_text(metadata_path, "the --metadata JSON file", MAX_METADATA_BYTES)
     info = parse_metadata(text, source=str(metadata_path))

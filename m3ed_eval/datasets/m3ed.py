@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 
 from ..errors import InputError
-from ..limits import MAX_CHUNK_BYTES, MAX_POSES
+from ..limits import MAX_CHUNK_BYTES, MAX_POSES, MAX_TIME_US
 from .ouster import MAX_METADATA_BYTES, SensorInfo, decode_sweep, parse_metadata, xyz_lut
 from .pose_files import read_pose_file
 from .poses import PoseTable, column_poses
@@ -33,8 +33,6 @@ __all__ = ["M3EDDataset", "M3EDWriter", "write_pose_file", "pose_path_for", "rea
 
 DATA_SUFFIX = "_data.h5"
 POSE_SUFFIX = "_pose_gt.h5"
-# ts_start / ts_end: int64 microseconds, read within +-2**62 (any later sum of two stays in int64)
-MAX_TIME_US = 1 << 62
 
 
 def pose_path_for(data_path: str | Path) -> Path:

@@ -401,6 +401,28 @@ def test_non_rigid_lidar_to_sensor_in_a_file(tmp_path, capsys):
     assert_one_line_error(["info", path], capsys, path, "not a rigid transform")
 
 
+@pytest.mark.parametrize(
+    "field, index, value, needle",
+    [
+        ("lidar_to_sensor_transform", 11, 1e300, "lidar_to_sensor_transform's translation"),
+        ("beam_to_lidar_transform", 3, 1e30, "beam_to_lidar_transform's translation"),
+        ("beam_to_lidar_transform", 0, 3.0, "beam_to_lidar_transform is not a rigid transform"),
+        ("lidar_origin_to_beam_origin_mm", None, -2e4, "lidar_origin_to_beam_origin_mm"),
+    ],
+)
+def test_frames_far_apart_or_not_rigid_in_the_metadata_are_refused_at_open(
+    tmp_path, capsys, field, index, value, needle
+):
+    # a sensor's frames are tens of mm apart: metres off would put every point out of the map's key range
+    doc = json.loads(metadata_text())
+    if index is None:
+        doc[field] = value
+    else:
+        doc[field][index] = value
+    path = write_m3ed(tmp_path / "far", make_sweeps(1, np.random.default_rng(1)), text=json.dumps(doc))
+    assert_one_line_error(["info", path], capsys, path, needle)
+
+
 def test_external_storage_is_refused(clean_file, tmp_path, capsys):
     raw = tmp_path / "outside.bin"
     raw.write_bytes(b"\x00" * 8 * 5)

@@ -751,19 +751,25 @@ def test_a_scan_without_returns_keeps_its_place_as_a_blank_sweep(drive, tmp_path
     assert not list(tmp_path.glob("x_*"))
 
 
-def test_convert_refuses_times_m3ed_cannot_hold(drive, tmp_path, capsys):
-    """A times.txt past M3ED's microsecond stamps (1e13 s: 1e19 us, over 2**62): one line naming it."""
+@pytest.mark.parametrize("command", ["convert", "run", "info"])
+def test_times_microsecond_stamps_cannot_hold_are_refused(drive, tmp_path, capsys, command):
+    """A times.txt past microsecond stamps (1e13 s: 1e19 us, over 2**62): one line naming the file and
+    line, from every command that reads the folder (run once wrote a 20-digit t_us)."""
     data, sweeps = drive
     folder = write_kitti_folder(tmp_path / "seq", data, kind="npy", scans=sweeps[:2])
-    (folder / "times.txt").write_text("1e13\n1.0000000001e13\n")
-    argv = [
-        "convert",
-        str(folder),
-        str(tmp_path / "x"),
-        "--metadata",
-        str(write_drive_metadata(data, tmp_path / "m.json")),
-    ]
-    one_line_error(capsys, argv, str(folder / "times.txt"), "cannot hold")
+    (folder / "times.txt").write_text("1.0\n1e13\n")
+    argv = {
+        "convert": [
+            "convert",
+            str(folder),
+            str(tmp_path / "x"),
+            "--metadata",
+            str(write_drive_metadata(data, tmp_path / "m.json")),
+        ],
+        "run": ["run", str(folder), "--out", str(tmp_path / "x_out")],
+        "info": ["info", str(folder)],
+    }[command]
+    one_line_error(capsys, argv, f"{folder / 'times.txt'}:2: time 10000000000000 s", "cannot hold")
     assert not list(tmp_path.glob("x_*"))
 
 

@@ -42,6 +42,9 @@ MAX_JSON_DEPTH = 64
 MAX_JSON_INT_DIGITS = 40
 # |R^T R - I|, |det R - 1| and |last row - (0, 0, 0, 1)| of lidar_to_sensor_transform
 RIGID_TOL = 1e-4
+# the offsets between an Ouster's frames (lidar to sensor, beam origin to lidar) are tens of mm; 10 m
+# is far beyond any sensor, and keeps every point inside the map's key range
+MAX_FRAME_OFFSET_MM = 10_000.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,6 +175,15 @@ def _check_rigid(T: np.ndarray, what: str, source: str) -> None:
         raise InputError(
             f"{source}: Ouster metadata {what} is not a rigid transform (|R^T R - I| = {ortho:.2g}, "
             f"det R = {det:.6g}, last row {T[3].tolist()})"
+        )
+
+
+def _check_offset(offset_mm: np.ndarray, what: str, source: str) -> None:
+    """InputError unless every component of an offset between the sensor's frames is within MAX_FRAME_OFFSET_MM."""
+    if float(np.abs(offset_mm).max()) > MAX_FRAME_OFFSET_MM:
+        raise InputError(
+            f"{source}: Ouster metadata {what} is {offset_mm.tolist()} mm; expected offsets of at most "
+            f"{MAX_FRAME_OFFSET_MM:.0f} mm between the sensor's frames"
         )
 
 
@@ -331,13 +343,17 @@ def _parse_document(doc, source: str) -> SensorInfo:
     else:
         lidar_to_sensor = np.array(OS1_LIDAR_TO_SENSOR)
     _check_rigid(lidar_to_sensor, "lidar_to_sensor_transform", source)
+    _check_offset(lidar_to_sensor[:3, 3], "lidar_to_sensor_transform's translation", source)
     if "beam_to_lidar_transform" in beams:
         beam_to_lidar = _transform(beams["beam_to_lidar_transform"], "beam_to_lidar_transform", source)
+        _check_rigid(beam_to_lidar, "beam_to_lidar_transform", source)
+        _check_offset(beam_to_lidar[:3, 3], "beam_to_lidar_transform's translation", source)
         n_default = float(beam_to_lidar[0, 3])
     else:
         n_default = OS1_BEAM_ORIGIN_MM
     value = beams.get("lidar_origin_to_beam_origin_mm", n_default)
     n_mm = float(_number_list([value], "lidar_origin_to_beam_origin_mm", source, 1)[0])
+    _check_offset(np.array([n_mm]), "lidar_origin_to_beam_origin_mm", source)
     if "beam_to_lidar_transform" not in beams:
         beam_to_lidar = np.eye(4)
         beam_to_lidar[0, 3] = n_mm
