@@ -294,10 +294,13 @@ def calibration(estimates, realized) -> Calibration | None:
     starts, ends = fit.blocks[:-1], fit.blocks[1:]
     weighted_x = np.add.reduceat(unique_x * counts, starts)
     count = np.add.reduceat(counts, starts)
+    # the identity and the constant mean are both increasing in the estimate, so the isotonic fit
+    # scores no worse than either: mcb, dsc >= 0, and a difference a rounding error below 0 is 0
+    # (it read as a negative "discrimination" of -1e-17 in a spreadsheet)
     return Calibration(
         mse=score,
-        mcb=score - score_iso,
-        dsc=unc - score_iso,
+        mcb=max(score - score_iso, 0.0),
+        dsc=max(unc - score_iso, 0.0),
         unc=unc,
         estimate_low=unique_x[starts],
         estimate_high=unique_x[ends - 1],

@@ -226,3 +226,21 @@ def test_an_offset_removes_miscalibration_but_adds_no_discrimination():
 
 def test_calibration_without_items_is_none():
     assert calibration([], []) is None
+
+
+def test_constant_outcomes_discriminate_exactly_zero_never_a_rounding_error_below():
+    # every outcome equal: unc and the fit's score are both 0 in exact arithmetic, and both a rounding
+    # error in floating point, where their difference can fall below 0 (scipy's fit, computed here
+    # the way the module computes it, shows that it does for these draws)
+    from scipy.optimize import isotonic_regression
+
+    gen = np.random.default_rng(0)
+    raw_below_zero = 0
+    for _ in range(20):
+        x, y = gen.uniform(0, 1, 11), np.full(11, 0.1)
+        fit = isotonic_regression(np.full(11, 0.1), weights=np.ones(11), increasing=True)
+        unc, score_iso = np.mean((np.mean(y) - y) ** 2), np.mean((fit.x - y) ** 2)
+        raw_below_zero += unc - score_iso < 0
+        cal = calibration(x, y)
+        assert cal.dsc >= 0.0 and cal.mcb >= 0.0 and cal.dsc == pytest.approx(0.0, abs=1e-30)
+    assert raw_below_zero > 0  # the case exists: without the floor, dsc would be negative here
