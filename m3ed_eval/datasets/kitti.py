@@ -20,7 +20,6 @@ from ..limits import (
     MAX_FOLDER_SCANS,
     MAX_OFF_MODEL_SHARE,
     MAX_PLY_HEADER_BYTES,
-    MAX_TIME_US,
     MAX_TIMES_TEXT_BYTES,
 )
 from .pose_files import (
@@ -31,6 +30,7 @@ from .pose_files import (
     read_number_table,
     read_pose_file,
     read_text,
+    seconds_to_us,
 )
 from .poses import PoseTable
 from .scan import Scan, scan_selection
@@ -289,14 +289,7 @@ def read_times_us(path: Path) -> np.ndarray:
         raise InputError(f"{path}: no times; expected one time in seconds a line, one per scan")
     if values.shape[1] != 1:
         raise InputError(f"{path}:{lines[0]}: {values.shape[1]} numbers; expected one time in seconds a line")
-    ts_us = np.rint(values[:, 0] * 1e6)
-    far = np.nonzero(~(np.abs(ts_us) < MAX_TIME_US))[0]
-    if far.size:  # a run writes them as whole microseconds (steps.csv's t_us), an M3ED file as int64
-        k = int(far[0])
-        raise InputError(
-            f"{path}:{lines[k]}: time {values[k, 0]:.17g} s is beyond +-{MAX_TIME_US * 1e-6:.4g} s, "
-            "which microsecond stamps cannot hold"
-        )
+    ts_us = np.rint(seconds_to_us(path, lines, values[:, 0]))
     back = np.nonzero(np.diff(ts_us) <= 0)[0]
     if back.size:
         k = int(back[0]) + 1
@@ -513,7 +506,11 @@ def cloud_pixels(points_m: np.ndarray, info) -> CloudPixels:
     layout = layout_for(info)
     step_mm = 1 << layout.range_shift
     px = pixels_of_points(points_m, info)
-    range_mm = np.rint(px["range_mm"] / step_mm).astype(np.int64) * step_mm
+    # a range past the profile's field (up to inf, for a float32-max coordinate) is off the model: held
+    # just past the field before the integer cast, which it would otherwise overflow
+    past_field = float(int(layout.range_mask) + 1)
+    steps = np.rint(np.nan_to_num(px["range_mm"] / step_mm, nan=past_field, posinf=past_field, neginf=0.0))
+    range_mm = np.clip(steps, 0.0, past_field).astype(np.int64) * step_mm
     on_model = (
         (px["altitude_residual"] <= MAX_BEAM_RESIDUAL_SPACINGS)
         & (px["column_residual"] <= MAX_BEAM_RESIDUAL_SPACINGS)

@@ -310,11 +310,11 @@ class M3EDDataset(SkipCounter):
             )
         for what, ts in (("ts_start", ts_start), ("ts_end", ts_end)):
             if (
-                not np.issubdtype(ts.dtype, np.number)
+                not (np.issubdtype(ts.dtype, np.integer) or np.issubdtype(ts.dtype, np.floating))
                 or not np.all(np.isfinite(ts))
                 or np.any(np.abs(ts) >= MAX_TIME_US)
             ):
-                raise InputError(f"{path}:/ouster/{what}: expected finite numeric timestamps in microseconds")
+                raise InputError(f"{path}:/ouster/{what}: expected finite real timestamps in microseconds")
         self.ts_start_us = ts_start.astype(np.int64)
         self.ts_end_us = ts_end.astype(np.int64)
         _check_sweep_times(path, self.ts_start_us, self.ts_end_us)

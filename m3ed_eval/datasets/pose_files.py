@@ -14,7 +14,7 @@ import h5py
 import numpy as np
 
 from ..errors import InputError, printable
-from ..limits import MAX_POSE_TEXT_BYTES, MAX_POSES
+from ..limits import MAX_POSE_TEXT_BYTES, MAX_POSES, MAX_TIME_US
 from .poses import RIGID_TOL, PoseTable, quaternion_to_matrix
 from .source import check_regular_file
 
@@ -130,8 +130,22 @@ def kitti_matrices(values: np.ndarray) -> np.ndarray:
     return T
 
 
+def seconds_to_us(path: Path, lines: np.ndarray, seconds: np.ndarray) -> np.ndarray:
+    """Times in seconds (a text file's column, lines: their line numbers) as microseconds; InputError
+    naming the line for a finite time past +-MAX_TIME_US (no int64 microsecond stamp holds it; a
+    product that overflowed would warn and turn inf). NaN and inf are left for the caller to name."""
+    far = np.nonzero(np.isfinite(seconds) & ~(np.abs(seconds) < MAX_TIME_US * 1e-6))[0]
+    if far.size:
+        k = int(far[0])
+        raise InputError(
+            f"{path}:{lines[k]}: time {seconds[k]:.17g} s is beyond +-{MAX_TIME_US * 1e-6:.4g} s, "
+            "which microsecond stamps cannot hold"
+        )
+    return seconds * 1e6
+
+
 def _tum_table(path: Path, values: np.ndarray, lines: np.ndarray) -> PoseTable:
-    ts_us = values[:, 0] * 1e6
+    ts_us = seconds_to_us(path, lines, values[:, 0])
     _check_times(path, lines, ts_us)
     q_xyzw = values[:, 4:8]
     norm = np.linalg.norm(q_xyzw, axis=1)

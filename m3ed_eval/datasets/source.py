@@ -71,17 +71,21 @@ def check_regular_file(path: Path, what: str) -> None:
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc.strerror}; expected {what})") from None
     if not stat.S_ISREG(mode):
-        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "not a regular file"
+        kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else "a device or socket"
         raise InputError(f"{path}: {kind}, not a regular file (expected {what})")
 
 
 def read_bounded_text(path: Path, what: str, max_bytes: int) -> str:
-    """The text of a small input file (`what` it is, for messages): a regular file under `max_bytes`,
-    undecodable bytes replaced (the parser that follows names what is wrong)."""
+    """The UTF-8 text of a small input file (`what` it is, for messages): a regular file under
+    `max_bytes`; InputError naming the file otherwise (an M3ED file's metadata is held to the same)."""
     check_regular_file(path, what)  # a FIFO would block
     if path.stat().st_size > max_bytes:
         raise InputError(f"{path}: {what} over {max_bytes} bytes")
-    return path.read_text(encoding="utf-8", errors="replace")
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: {what} is not UTF-8 text (byte {exc.start})") from None
 
 
 def sensor_description(info) -> str:

@@ -394,6 +394,17 @@ def test_sweeps_in_reversed_time_order(tmp_path, capsys):
     assert_one_line_error(["info", path], capsys, path, "reversed time order", "5100000", "5200000")
 
 
+@pytest.mark.parametrize("dtype", [np.complex128, np.bool_])
+def test_sweep_times_that_are_not_real_numbers_are_refused(tmp_path, capsys, dtype):
+    # complex times passed as "numbers" and lost their imaginary part with a warning on stderr
+    path = write_m3ed(tmp_path / "cx", make_sweeps(2, np.random.default_rng(1)))
+    with h5py.File(path, "r+") as f:
+        start = f["ouster/ts_start"][:]
+        del f["ouster/ts_start"]
+        f["ouster/ts_start"] = start.astype(dtype)
+    assert_one_line_error(["info", path], capsys, path, "/ouster/ts_start: expected finite real timestamps")
+
+
 def test_non_rigid_lidar_to_sensor_in_a_file(tmp_path, capsys):
     doc = json.loads(metadata_text())
     doc["lidar_to_sensor_transform"][0] = -1.3

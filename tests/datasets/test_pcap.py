@@ -411,6 +411,15 @@ def test_metadata_of_another_sensor_is_one_line(drive, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_metadata_that_is_not_utf8_is_one_line(drive, tmp_path, capsys):
+    # as an M3ED file's metadata: bytes replaced by U+FFFD would hide what the file says
+    pcap = capture(tmp_path, drive)
+    text = pcap.with_suffix(".json").read_bytes()
+    pcap.with_suffix(".json").write_bytes(text.replace(b'"prod_line": "', b'"prod_line": "\xff', 1))
+    code, _, err = cli(["info", str(pcap), "--poses", str(drive[1])], capsys)
+    assert_one_line_error(code, err, str(pcap.with_suffix(".json")), "not UTF-8 text")
+
+
 @pytest.mark.parametrize(
     "edit, args, expected",
     [

@@ -88,6 +88,8 @@ def pose_lines(drive, n=12) -> list[str]:
         ("not_unit", (":3:", "quaternion", "norm 1.2", "not be orthonormal")),
         ("garbage_word", (":2:", "'x0.1' is not a number")),
         ("nan", (":4:", "NaN or inf")),
+        # 1e303 s: 1e309 us overflows float64 (it once warned on stderr before its error)
+        ("far_time", (":6:", "time 1e+303 s is beyond", "cannot hold")),
         ("short_line", (":6:", "7 numbers, expected 8")),
         ("nine_columns", (":1:", "9 numbers on the first pose line", "TUM", "KITTI")),
         ("empty", ("no poses",)),
@@ -107,6 +109,8 @@ def test_bad_tum_files_are_refused_with_file_and_line(drive, tmp_path, capsys, c
         lines[1] = lines[1].replace(lines[1].split()[1], "x0.1", 1)
     elif case == "nan":
         lines[3] = lines[3].replace(lines[3].split()[2], "nan", 1)
+    elif case == "far_time":
+        lines[5] = " ".join(["1e303", *lines[5].split()[1:]])
     elif case == "short_line":
         lines[5] = " ".join(lines[5].split()[:7])
     elif case == "nine_columns":
