@@ -81,26 +81,27 @@ class Bag:
             return self.T["std_msgs/msg/Header"](seq=0, stamp=self.time(t_us), frame_id=frame)
         return self.T["std_msgs/msg/Header"](stamp=self.time(t_us), frame_id=frame)
 
-    def pose(self, M: np.ndarray):
-        q = matrix_to_quaternion(M[:3, :3])
+    def pose(self, M: np.ndarray, q_scale: float = 1.0):
+        """M as a Pose; q_scale scales its quaternion (a writer's bug: 0 or 2 makes it off unit norm)."""
+        q = matrix_to_quaternion(M[:3, :3]) * q_scale
         return self.T["geometry_msgs/msg/Pose"](
             position=self.T["geometry_msgs/msg/Point"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
             orientation=self.T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
         )
 
-    def transform(self, M: np.ndarray):
-        q = matrix_to_quaternion(M[:3, :3])
+    def transform(self, M: np.ndarray, q_scale: float = 1.0):
+        q = matrix_to_quaternion(M[:3, :3]) * q_scale
         return self.T["geometry_msgs/msg/Transform"](
             translation=self.T["geometry_msgs/msg/Vector3"](x=M[0, 3], y=M[1, 3], z=M[2, 3]),
             rotation=self.T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
         )
 
-    def odometry(self, topic, t_us, M, frame="world", child="os_sensor"):
+    def odometry(self, topic, t_us, M, frame="world", child="os_sensor", q_scale=1.0):
         zero = self.T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
         msg = self.T["nav_msgs/msg/Odometry"](
             header=self.header(t_us, frame),
             child_frame_id=child,
-            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(M), covariance=np.zeros(36)),
+            pose=self.T["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(M, q_scale), covariance=np.zeros(36)),
             twist=self.T["geometry_msgs/msg/TwistWithCovariance"](
                 twist=self.T["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
             ),
@@ -118,11 +119,11 @@ class Bag:
         )
         self.write(topic, "geometry_msgs/msg/PoseWithCovarianceStamped", t_us * 1000, msg)
 
-    def tf(self, topic, t_us, links):
+    def tf(self, topic, t_us, links, q_scale=1.0):
         """links: (parent, child, 4x4) stamped at t_us."""
         tfs = [
             self.T["geometry_msgs/msg/TransformStamped"](
-                header=self.header(t_us, p), child_frame_id=c, transform=self.transform(M)
+                header=self.header(t_us, p), child_frame_id=c, transform=self.transform(M, q_scale)
             )
             for p, c, M in links
         ]

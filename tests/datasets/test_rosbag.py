@@ -463,6 +463,7 @@ def assert_one_line_error(code, err, *fragments):
     assert lines[0].startswith("apgame-eval: error:")
     for frag in fragments:
         assert frag in lines[0], lines[0]
+    return lines[0]
 
 
 def two_cloud_bag(path):
@@ -789,3 +790,24 @@ def test_a_damaged_cloud_after_the_first_is_skipped_and_counted_as_bad_cloud(tmp
     assert code == 0, err
     rows = read_csv(out / "summary.csv")
     assert {r["skip_reasons"] for r in rows} == {"bad_cloud=2"} and {r["steps"] for r in rows} == {"3"}
+
+
+@pytest.mark.parametrize("q_scale, norm", [(2.0, "norm 2"), (0.0, "norm 0")])
+@pytest.mark.parametrize("source", ["odometry", "tf"])
+def test_a_pose_quaternion_off_unit_norm_is_refused_naming_the_sample(tmp_path, capsys, q_scale, norm, source):
+    # as a TUM file's: norm 2 was renormalised in silence, and norm 0 was named as NaN after sorting
+    path = tmp_path / "q"
+    rng = np.random.default_rng(3)
+    times = pose_times(T0_US - 50_000, T0_US + 250_000)
+    with Bag(path, "ros2") as bag:
+        for k, t_us in enumerate(times):
+            scale = q_scale if k == 4 else 1.0
+            if source == "odometry":
+                bag.odometry("/odom", t_us, motion(t_us)[0], q_scale=scale)
+            else:
+                bag.tf("/tf", t_us, [("odom", "os_sensor", motion(t_us)[0])], q_scale=scale)
+        cloud, *_ = make_cloud("t", T0_US, 1, 20, rng)
+        bag.cloud("/points", T0_US, "os_sensor", cloud, LAYOUTS["t"][1])
+    code, err = run_cli(["info", str(path)], capsys)
+    line = assert_one_line_error(code, err, str(path), f"pose 4 (stamp {times[4]:.0f} us)", norm, "unit quaternion")
+    assert ("/odom" if source == "odometry" else "TF odom -> os_sensor") in line

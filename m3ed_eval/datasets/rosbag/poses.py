@@ -13,7 +13,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...limits import MAX_CALIB_BYTES
-from ..poses import PoseTable, check_rigid, invert_rigid, quaternion_to_matrix
+from ..poses import RIGID_TOL, PoseTable, check_rigid, invert_rigid, quaternion_to_matrix
 from ..source import check_regular_file
 from .io import ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE, iter_messages, stamp_us
 
@@ -75,19 +75,30 @@ def read_pose_topic(reader, path: Path, topic: str, msgtype: str, extrinsic) -> 
         pose = msg.pose.pose if msgtype in (ODOMETRY_TYPE, POSE_COV_STAMPED_TYPE) else msg.pose
         p, q = pose.position, pose.orientation
         samples.extend((stamp_us(msg.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z))
-    ts_us, T = samples_to_poses(samples)
+    ts_us, T = samples_to_poses(samples, f"{path}:{topic}")
     return table_from_samples(ts_us, T, extrinsic, f"{path}:{topic}")
 
 
-def samples_to_poses(samples: array) -> tuple[np.ndarray, np.ndarray]:
-    """A flat buffer of (t_us, x, y, z, qw, qx, qy, qz) samples to stamps (M,) and (M, 4, 4)."""
+def samples_to_poses(samples: array, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """A flat buffer of (t_us, x, y, z, qw, qx, qy, qz) samples to stamps (M,) and (M, 4, 4).
+
+    A quaternion more than RIGID_TOL off unit norm (zero included) is bad input naming `source`, the
+    sample and its stamp, as a TUM file's is: a rotation would not be orthonormal, and renormalising
+    one of norm 2 would hide a writer's bug. NaN is left for PoseTable to name.
+    """
     raw = np.frombuffer(samples, dtype=np.float64).reshape(-1, 8) if len(samples) else np.zeros((0, 8))
     q = raw[:, 4:]
     norm = np.linalg.norm(q, axis=1, keepdims=True)
+    off = np.nonzero(np.abs(norm[:, 0] - 1.0) > RIGID_TOL)[0]
+    if off.size:
+        k = int(off[0])
+        raise InputError(
+            f"{source}: pose {k} (stamp {raw[k, 0]:.0f} us) has a quaternion (qw qx qy qz) of norm "
+            f"{norm[k, 0]:.6g}; expected a unit quaternion"
+        )
     T = np.zeros((len(raw), 4, 4))
     T[:, 3, 3] = 1.0
-    # A zero quaternion is no rotation: NaN makes PoseTable reject it by index.
-    T[:, :3, :3] = quaternion_to_matrix(np.divide(q, norm, out=np.full_like(q, np.nan), where=norm > 0))
+    T[:, :3, :3] = quaternion_to_matrix(q / norm)
     T[:, :3, 3] = raw[:, 1:4]
     return raw[:, 0].copy(), T
 
@@ -120,7 +131,8 @@ class TfTree:
                 p, q = tf.transform.translation, tf.transform.rotation
                 sample = (stamp_us(tf.header.stamp), p.x, p.y, p.z, q.w, q.x, q.y, q.z)
                 if topic in static_topics:
-                    tree.static[(parent, child)] = samples_to_poses(array("d", sample))[1][0]
+                    where = f"{path}:{topic} {parent} -> {child}"
+                    tree.static[(parent, child)] = samples_to_poses(array("d", sample), where)[1][0]
                 else:
                     tree.dynamic.setdefault((parent, child), array("d")).extend(sample)
         tree._check_acyclic()
@@ -205,7 +217,7 @@ class TfTree:
         for parent, child, _ in links:
             key = (parent, child)
             if key in self.dynamic:
-                ts, mats = samples_to_poses(self.dynamic[key])
+                ts, mats = samples_to_poses(self.dynamic[key], f"{self.path}: TF {parent} -> {child}")
                 if len(np.unique(ts)) >= 2:
                     tables[key] = table_from_samples(ts, mats, None, f"{self.path}: TF {parent} -> {child}")
                 else:
