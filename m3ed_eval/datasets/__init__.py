@@ -45,6 +45,20 @@ def is_rosbag(path: str | Path) -> bool:
     return p.suffix in {".bag", ".mcap", ".db3"}
 
 
+def _unknown_folder(p: Path) -> str:
+    """What a folder that is no recording would need to be one (a folder of bag files without their index)."""
+    bag_files = sorted(f.name for f in p.iterdir() if f.suffix in (".db3", ".mcap"))[:3]
+    if bag_files:
+        return (
+            f"{p}: a folder of ROS 2 bag files ({', '.join(bag_files)}) without metadata.yaml; restore it, "
+            "or pass one .db3 / .mcap file"
+        )
+    return (
+        f"{p}: a folder, but neither a ROS 2 bag (metadata.yaml) nor a KITTI scan folder (velodyne/, times.txt); "
+        "expected a recording or an M3ED <seq>_data.h5 file"
+    )
+
+
 def is_capture(path: str | Path) -> bool:
     """A packet capture: a .pcap / .pcapng file, or any regular file opening with a pcap or pcapng magic number."""
     from .pcap import capture_kind
@@ -110,6 +124,8 @@ def open_dataset(path: str | Path, **options) -> ScanSource:
 
         _refuse_bag_options(p, options, keep=("extrinsic",), what=NOT_A_BAG)
         return KittiFolderDataset(p, **options)
+    if p.is_dir():
+        raise InputError(_unknown_folder(p))
     _refuse_bag_options(p, options, keep=(), what="M3ED files carry their own metadata and topics")
     from .m3ed import M3EDDataset
 

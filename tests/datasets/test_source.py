@@ -64,3 +64,19 @@ def test_bag_options_on_an_m3ed_file_are_refused_naming_the_file_and_every_flag(
         readers = "ROS bags and pcaps" if pcaps_too & set(flags) else "ROS bags"
         assert f"{data}: {', '.join(sorted(flags))} only apply to {readers} (M3ED" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_folder_that_is_no_recording_says_what_it_would_need(tmp_path):
+    import pytest
+
+    from m3ed_eval.errors import InputError
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match=r"neither a ROS 2 bag \(metadata.yaml\) nor a KITTI scan folder"):
+        open_dataset(empty)
+    # a ROS 2 bag whose metadata.yaml is gone: named as such, not as a missing M3ED file
+    bag = write_cloud_bag(tmp_path / "bag", "ros2", "t", (1, 20))[0]
+    (bag / "metadata.yaml").unlink()
+    with pytest.raises(InputError, match=r"a folder of ROS 2 bag files \(bag\.db3\) without metadata.yaml"):
+        open_dataset(bag)
