@@ -586,6 +586,12 @@ def test_forged_message_counts_in_the_index_are_refused(tmp_path, capsys):
     # The largest count the bytes allow, beside the other topics' honest counts, is taken as stated.
     meta.write_text(honest.replace(entry, entry.replace("count: 2", f"count: {size - others}")))
     assert RosbagDataset(path).describe()["clouds"] == size - others
+    # the bag's own total (rosbags adds it up: a word there was an internal error)
+    top = next(line for line in honest.splitlines() if line.startswith("  message_count: "))
+    for forged in ("many", -1):
+        meta.write_text(honest.replace(f"\n{top}\n", f"\n  message_count: {forged}\n"))
+        code, err = run_cli(["info", str(path)], capsys)
+        assert_one_line_error(code, err, str(path), f"claims {forged!r} messages in all", "index is corrupt")
 
 
 @pytest.mark.parametrize("version", ["ros1", "ros2"])

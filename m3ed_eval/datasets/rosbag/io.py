@@ -271,6 +271,9 @@ def topic_table(reader, path: Path) -> dict[str, dict]:
     """topic -> {type, count} from the bag's index (no message is read); counts the bag's bytes
     cannot hold (limits.MIN_BAG_MESSAGE_BYTES) are an InputError."""
     table: dict[str, dict] = {}
+    for claimed in (getattr(r, "message_count", 0) for r in getattr(reader, "readers", ())):
+        if not isinstance(claimed, int) or claimed < 0:  # rosbags would fail adding it up
+            raise InputError(f"{path}: the bag's index claims {claimed!r} messages in all; the index is corrupt")
     for conn in reader.connections:
         entry = table.setdefault(conn.topic, {"type": conn.msgtype, "count": 0})
         count = conn.msgcount
