@@ -32,7 +32,8 @@ __all__ = [
 
 BOOTSTRAP_BLOCK_STEPS = 10  # scans per block: the gains of nearby scans of a drive are correlated
 # blocks a segment needs for an interval: with fewer, the resamples share most of their steps and the
-# interval is far too narrow (docs/method.md: 95% intervals covered the mean 72% of the time at 2 blocks)
+# interval is far too narrow (benchmarks/bootstrap_coverage.py: a 95% interval held the mean of 64% of
+# 20-step AR(1) series, 83% at 50)
 BOOTSTRAP_MIN_BLOCKS = 5
 BOOTSTRAP_RESAMPLES = 2000
 INTERVAL_LEVEL = 0.95
