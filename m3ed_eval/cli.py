@@ -545,6 +545,9 @@ def compare(folders, metric: str, csv_path: str | None, latex_path: str | None) 
     from .outputs.csv_format import csv_text
     from .outputs.write import write_text_atomic
 
+    for flag, target in (("--csv", csv_path), ("--latex", latex_path)):
+        if target is not None:
+            _refuse_a_results_file(flag, target, folders)
     result = compare_folders([read_folder(f) for f in folders], metric)
     for warning in result.warnings:
         click.echo(f"apgame-eval: warning: {warning}", err=True)
@@ -558,6 +561,25 @@ def compare(folders, metric: str, csv_path: str | None, latex_path: str | None) 
         click.echo(f"wrote {printable(latex_path)}")
     if csv_path is None and latex_path is None:
         click.echo(format_text(result))
+
+
+def _refuse_a_results_file(flag: str, target: str, folders) -> None:
+    """InputError unless `target` is outside the compared folders' results: a run's or a batch's own
+    file there (summary.csv, config.json, a job's steps.csv, ...) would be replaced by the table."""
+    import fnmatch
+    from pathlib import Path
+
+    from .outputs.files import BATCH_SUMMARY, RUN_FILE_PATTERNS
+
+    where = Path(target).resolve()
+    for folder in folders:
+        root = Path(folder).resolve()
+        if where != root and root not in where.parents:
+            continue
+        if where.name == BATCH_SUMMARY or any(fnmatch.fnmatchcase(where.name, p) for p in RUN_FILE_PATTERNS):
+            raise InputError(
+                f"{flag} {target}: a results file of {folder}, which the table would replace; write it elsewhere"
+            )
 
 
 @cli.command()

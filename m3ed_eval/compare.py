@@ -21,7 +21,7 @@ from .metrics import reduction_pct
 from .outputs.files import BATCH_SUMMARY, RUN_CONFIG, RUN_SUMMARY
 from .outputs.folder import OUTPUT_ONLY_OPTIONS
 from .outputs.read import FolderResults, folder_kind, number, read_results
-from .schema import DISPLAY_NAMES, INTERVAL_COLUMNS
+from .schema import CHOICE_PARAM, CHOICE_SUMMARY, DISPLAY_NAMES, INTERVAL_COLUMNS
 
 KEY_COLUMNS = ("dataset", "noise", "learner")
 # Metrics that are an error against r* (lower is better): only these get a reduction vs the baseline.
@@ -285,10 +285,13 @@ def compare(folders: list[FolderResults], metric: str = "mae") -> Comparison:
     order: dict[tuple, None] = {}  # the rows in order of first appearance (a dict: O(1) membership)
     names: dict = {}
     values, stds, reductions, notes, batch_labels, intervals = {}, {}, {}, [], [], {}
+    lacking_ids = _folders_without(folders, metric)
     for folder, label, dataset_key in zip(folders, labels, keys_of):
         column = folder.value_column(metric)
-        if column not in folder.header:
-            raise InputError(f"{folder.source}: no column {column} for --metric {metric}")
+        if id(folder) in lacking_ids:  # its cells stay blank: the other folders are still compared
+            notes.append(f"{folder.source}: no column {column}; its {metric} cells are blank")
+            _add_rows(folder, dataset_key, order, names)
+            continue
         std_column = f"{metric}_std" if folder.kind == "batch" and f"{metric}_std" in folder.header else None
         ends = INTERVAL_COLUMNS.get(metric, ())
         interval_columns = ends if all(c in folder.header for c in ends) and ends else None
@@ -323,7 +326,7 @@ def compare(folders: list[FolderResults], metric: str = "mae") -> Comparison:
         for f, o in zip(folders, origins)
         if any(v.parameters is None for v in o.values())
     ]
-    warnings = parameter_warnings(labels, origins, keys_of, names)
+    warnings = parameter_warnings(labels, origins, keys_of, names, metric)
     return Comparison(
         metric,
         labels,
@@ -337,6 +340,22 @@ def compare(folders: list[FolderResults], metric: str = "mae") -> Comparison:
         [printable(w) for w in warnings],
         intervals=intervals,
     )
+
+
+def _folders_without(folders: list[FolderResults], metric: str) -> set[int]:
+    """The ids of the folders without the metric's column; InputError when no folder has it."""
+    lacking = [f for f in folders if f.value_column(metric) not in f.header]
+    if len(lacking) == len(folders):  # nothing to compare
+        raise InputError(f"{lacking[0].source}: no column {lacking[0].value_column(metric)} for --metric {metric}")
+    return {id(f) for f in lacking}
+
+
+def _add_rows(folder: FolderResults, dataset_key: dict, order: dict, names: dict) -> None:
+    """The rows of a folder without the metric, so that they are listed (blank) where they belong."""
+    for row in folder.rows:
+        data = dataset_key[row["dataset"]]
+        order.setdefault((data, row["noise"], row["learner"]))
+        names.setdefault(data, row["dataset"])
 
 
 def _dataset_keys(origins: list[dict[str, Origin]]) -> list[dict[str, tuple]]:
@@ -384,10 +403,12 @@ def _shown(value) -> str:
     return "none" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def parameter_warnings(labels, origins, keys_of, names) -> list[str]:
+def parameter_warnings(labels, origins, keys_of, names, metric: str = "mae") -> list[str]:
     """One line per parameter in which folders differ: level and gain unit across all folders (the table's
-    units), every other parameter where two folders hold the same data file."""
-    return _unit_warnings(labels, origins) + _same_data_warnings(labels, origins, keys_of, names)
+    units), every other parameter where two folders hold the same data file. `--candidates` changes only
+    the choice columns (every other number is the same with and without it), so it counts for those alone."""
+    ignored = () if metric in {c.name for c in CHOICE_SUMMARY} else (CHOICE_PARAM[0],)
+    return _unit_warnings(labels, origins) + _same_data_warnings(labels, origins, keys_of, names, ignored)
 
 
 def _unit_warnings(labels, origins) -> list[str]:
@@ -405,7 +426,7 @@ def _unit_warnings(labels, origins) -> list[str]:
     return warnings
 
 
-def _same_data_warnings(labels, origins, keys_of, names) -> list[str]:
+def _same_data_warnings(labels, origins, keys_of, names, ignored=()) -> list[str]:
     """The other parameters in which folders differ on the same data file, one line per parameter and values."""
     differences: dict[tuple, list] = {}  # (parameter, (label, value) pairs) -> dataset names
     per_data: dict[tuple, list] = {}
@@ -417,7 +438,7 @@ def _same_data_warnings(labels, origins, keys_of, names) -> list[str]:
         if len({label for label, _ in entries}) < 2:
             continue
         for parameter in dict.fromkeys(p for _, params in entries for p in params):
-            if parameter in UNIT_PARAMETERS:
+            if parameter in UNIT_PARAMETERS or parameter in ignored:
                 continue
             pairs = tuple((label, _shown(params.get(parameter))) for label, params in entries)
             if len({value for _, value in pairs}) > 1:

@@ -407,3 +407,50 @@ def test_choice_regret_compares_the_picks_and_the_random_one(tmp_path, capsys):
     expected = {r["learner"]: r["choice_regret"] for r in read_csv(run / "summary.csv")}
     got = {r["learner"]: r["run"] for r in read_csv(target)}
     assert got == expected and expected["random"] != "" and expected["hindsight"] == ""
+
+
+@pytest.mark.parametrize("target", ["run_a/summary.csv", "run_a/config.json", "batch/batch_summary.csv", "job"])
+@pytest.mark.parametrize("flag", ["--csv", "--latex"])
+def test_a_table_never_replaces_a_results_file_of_a_compared_folder(result_folders, capsys, target, flag):
+    # a typo away: `compare r --csv r/summary.csv` replaced the run's summary with the table
+    run, batch = result_folders["run_a"], result_folders["batch"]
+    if target == "job":
+        path = next(batch.rglob("steps.csv"))
+    else:
+        path = run.parent / target
+    before = path.read_bytes()
+    code, out, err = cli(["compare", str(run), str(batch), flag, str(path)], capsys)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert f"{flag} {path}: a results file of" in err
+    assert path.read_bytes() == before
+    # beside them, under another name, is fine
+    code, _, err = cli(["compare", str(run), flag, str(run / "comparison.txt")], capsys)
+    assert code == 0, err
+
+
+def test_a_metric_one_folder_lacks_leaves_its_cells_blank_with_a_note(result_folders, capsys, tmp_path):
+    # a batch has no clipped_pct_mean: the run is still compared, the batch's cells are blank
+    run, batch = result_folders["run_a"], result_folders["batch"]
+    target = tmp_path / "t.csv"
+    code, _, err = cli(["compare", str(run), str(batch), "--metric", "clipped_pct", "--csv", str(target)], capsys)
+    assert code == 0, err
+    assert f"{batch / 'batch_summary.csv'}: no column clipped_pct_mean; its clipped_pct cells are blank" in err
+    rows = read_csv(target)
+    run_column, batch_column = "run_a", "batch"  # clipped_pct is no error: no reduction columns
+    summary = {(r["noise"], r["learner"]): r["clipped_pct"] for r in read_csv(run / "summary.csv")}
+    assert all(r[batch_column] == "" for r in rows)
+    assert sorted(float(r[run_column]) for r in rows if r[run_column]) == sorted(
+        float(v) for v in summary.values() if v
+    )
+
+
+def test_candidates_count_only_for_the_choice_columns():
+    from types import SimpleNamespace
+
+    from m3ed_eval.compare import parameter_warnings
+
+    origins = [{"d": SimpleNamespace(parameters={"candidates": h, "rays": 8})} for h in (0, 2)]
+    keys_of = [{"d": ("file",)}, {"d": ("file",)}]
+    assert parameter_warnings(["a", "b"], origins, keys_of, {("file",): "d"}, "mae") == []
+    (line,) = parameter_warnings(["a", "b"], origins, keys_of, {("file",): "d"}, "choice_regret")
+    assert line == "the folders differ in candidates on d: a 0, b 2"
