@@ -12,7 +12,7 @@ import traceback
 
 import click
 
-from . import __version__, interrupts
+from . import __version__, interrupts, limits
 from .errors import ApgameError, InputError, OptionError, RunFailed, Terminated, printable
 
 
@@ -482,7 +482,13 @@ Examples:
     default=None,
     help="Figure file, .png, .pdf or .svg (default: FOLDER/plot.png).",
 )
-@click.option("--width", type=float, default=7.0, show_default=True, help="Figure width, 2-60 in (3.5 = one column).")
+@click.option(
+    "--width",
+    type=float,
+    default=7.0,
+    show_default=True,
+    help=f"Figure width, {limits.MIN_FIGURE_WIDTH_IN:g}-{limits.MAX_FIGURE_IN:g} in (3.5 = one column).",
+)
 @click.option(
     "--x",
     "x_axis",

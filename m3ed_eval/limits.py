@@ -223,7 +223,8 @@ MAX_BEAM_RESIDUAL_SPACINGS = 0.25
 MAX_OFF_MODEL_SHARE = 0.01
 
 # apgame-eval plot: every size taken from an option or from a file it reads is bounded
-MIN_FIGURE_WIDTH_IN = 2.0  # narrower, one panel's tick and axis labels no longer fit
+# narrower, the legend's longest entry and a panel's labels no longer fit (a journal's column is 3.3-3.5 in)
+MIN_FIGURE_WIDTH_IN = 3.0
 MAX_FIGURE_IN = 60.0  # width, and the height the panels need
 MAX_DPI = 1200
 MAX_CANVAS_PIXELS = 100_000_000  # width x height at --dpi: 400 MB of RGBA while drawing

@@ -641,7 +641,7 @@ def draw_scatter(plt, folder, width: float, bins: int = 40):
         norm = colors.LogNorm(vmin=1, vmax=max(top, 10.0))
     else:
         norm = colors.Normalize(vmin=0, vmax=max(top, 1.0))
-    fig, axes = _figure(plt, sum(len(c) for *_, c in panels), width, SQUARE_MIN_IN, 1.15, extra_in=0.8)
+    fig, axes = _figure(plt, sum(len(c) for *_, c in panels), width, SQUARE_MIN_IN, 1.15, extra_in=1.1)
     across = max(i for i in range(1, len(axes) + 1) if axes[i - 1][0].get_subplotspec().rowspan.start == 0)
     image, index = None, 0
     for group, params, beta, counts in panels:  # two histograms a group; one when baseline is the only learner
@@ -667,6 +667,10 @@ def draw_scatter(plt, folder, width: float, bins: int = 40):
     what = "rays" if level == "ray" else "views"
     bar = fig.colorbar(image, ax=[a for (a,) in axes], location="bottom", shrink=0.6, aspect=30)
     bar.set_label(f"{what} per cell", fontsize="small")
+    # a column of square panels leaves the layout slack it gives back at the bottom, where the bar's
+    # ticks slipped a few pixels off a tall figure: keep a margin of 0.15 in there
+    height = fig.get_size_inches()[1]
+    fig.get_layout_engine().set(rect=(0, 0.15 / height, 1, 1 - 0.15 / height))
     bar.ax.tick_params(labelsize="x-small")
     if level == "view":
         bar.locator = ticker.MaxNLocator(integer=True)
@@ -1169,7 +1173,68 @@ def figure(folder, kind: str, width: float = 7.0, x: str = "step", window: int =
         raise
     if not hasattr(fig, "notes"):
         fig.notes = []
+    fit_texts(fig)
     return fig
+
+
+def _wrapped(text: str, share: float, keep_units: bool = True) -> str:
+    """`text` with each line wrapped to `share` of its length (at least 8 characters a line), between
+    words only: `bits-per-ray` stays whole, and with keep_units a unit in parentheses too."""
+    import re
+    import textwrap
+
+    def fill(line: str) -> str:
+        # a unit in parentheses, "(bits-per-ray)" or "(evaluated scan)", stays on one line if it can
+        kept = re.sub(r"\([^()]*\)", lambda m: m.group().replace(" ", "\u00a0"), line) if keep_units else line
+        width = max(8, int(len(line) * share))
+        return textwrap.fill(kept, width, break_long_words=False, break_on_hyphens=False).replace("\u00a0", " ")
+
+    return "\n".join(fill(line) or line for line in text.split("\n"))
+
+
+def _leaves_along(extent, canvas, vertical: bool) -> bool:
+    """Whether a text's box passes the canvas's edges along its lines (up and down for a rotated label)."""
+    if vertical:
+        return extent.y0 < canvas.y0 - 1 or extent.y1 > canvas.y1 + 1
+    return extent.x0 < canvas.x0 - 1 or extent.x1 > canvas.x1 + 1
+
+
+def fit_texts(fig, rounds: int = 3) -> None:
+    """Wrap onto more lines the titles and axis labels that leave the canvas, and the titles and x labels
+    wider than their panel (they would run into the next one), then lay the figure out again: a narrow
+    --width, or three noise types across, would otherwise cut them off."""
+    for _ in range(rounds):
+        fig.canvas.draw()  # constrained layout places everything on a draw
+        renderer, canvas = fig.canvas.get_renderer(), fig.bbox
+        candidates = [(fig._suptitle, canvas.width, False)] if fig._suptitle is not None else []
+        for ax in fig.axes:
+            box = ax.get_window_extent(renderer)
+            # a panel squeezed by the layout's first passes is no measure: a floor of a share of the figure
+            width, height = max(box.width, 0.3 * canvas.width), max(box.height, 0.2 * canvas.height)
+            candidates += [(ax.title, width, False), (ax.xaxis.label, width, False), (ax.yaxis.label, height, True)]
+        changed = False
+        for text, room, vertical in candidates:
+            if not text.get_visible() or not text.get_text():
+                continue
+            extent = text.get_window_extent(renderer)
+            size = extent.height if vertical else extent.width
+            # only an overflow along the text's lines is mended by wrapping them (not one past the bottom)
+            leaves = _leaves_along(extent, canvas, vertical)
+            if (leaves or (not vertical and size > 1.02 * room)) and size > 0:
+                share = 0.95 * min(room, size) / size
+                wrapped = _wrapped(text.get_text(), share)
+                if wrapped == text.get_text():  # no room even for the unit on a line of its own
+                    wrapped = _wrapped(text.get_text(), share, keep_units=False)
+                changed |= wrapped != text.get_text()
+                text.set_text(wrapped)
+        for ax in fig.axes:  # category names under bars: upright when they run off the canvas
+            ticks = [t for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+            if ticks and ticks[0].get_rotation() == 0:
+                if any(_leaves_along(t.get_window_extent(renderer), canvas, False) for t in ticks):
+                    ax.tick_params(axis="x", labelrotation=90)
+                    changed = True
+        if not changed:
+            return
 
 
 def figures(folder, kind: str, out, width: float = 7.0, x: str = "step", window: int = 10):

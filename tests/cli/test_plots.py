@@ -59,12 +59,15 @@ def folders(result_folders, tmp_path_factory):
     assert exit_code(["-q", *small, *ray_options, "--out", str(ray)]) == 0
     assert exit_code(["-q", *small, "--horizon", "3", "--out", str(horizon)]) == 0
     assert exit_code(["-q", *small, "--learners", "baseline", "--out", str(root / "baseline")]) == 0
+    three = ["run", str(result_folders["data"]), *"--rays 16 --max-range 15 --export-map".split()]  # 3 noise types
+    assert exit_code(["-q", *three, "--stop", "4", "--out", str(root / "three")]) == 0
     return {
         "run": result_folders["run_a"],
         "batch": result_folders["batch"],
         "ray": ray,
         "horizon": horizon,
         "baseline": root / "baseline",
+        "three": root / "three",
     }
 
 
@@ -108,6 +111,7 @@ def _has_data(ax) -> bool:
 
 
 def _check_unit(label: str, gain_unit: str) -> None:
+    label = " ".join(label.split())  # a label wrapped onto more lines (plots.fit_texts) reads the same
     if label.startswith(COUNT_LABELS):
         return
     found = re.search(r"\(([^()]+)\)$", label)
@@ -147,6 +151,23 @@ def test_every_kind_fits_its_canvas_with_units_and_no_empty_panel(folders, where
     try:
         assert fig.get_size_inches()[0] == width
         assert 0.3 * width < fig.get_size_inches()[1] < 2.5 * width  # a sane height for one run or batch
+        check_figure(fig, _gain_unit(folders[where]))
+    finally:
+        plt.close(fig)
+
+
+@pytest.mark.parametrize("width", [3.0, 5.0, 7.0])
+@pytest.mark.parametrize("where", ["three", "batch", "ray"])
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_kind_fits_any_width_with_three_noise_types_across(folders, where, kind, width):
+    # three panels across at the default 7 in cut the third one's title and labels off, and widths
+    # other than 3.5 and 7 (the range is 2-60) cut or overlapped text: long texts are wrapped now
+    import matplotlib.pyplot as plt
+
+    if kind == "regret" and where == "ray":
+        return  # no regret at ray level (the test above)
+    fig = figure(folders[where], kind, width)
+    try:
         check_figure(fig, _gain_unit(folders[where]))
     finally:
         plt.close(fig)
@@ -521,6 +542,7 @@ def test_bad_inputs_exit_2(folders, tmp_path, capsys):
         ("--width", "nan"),
         ("--width", "-3"),
         ("--width", "1"),
+        ("--width", "2.9"),  # under the 3 in where a legend entry still fits
         ("--dpi", "100000"),
         ("--dpi", "0"),
         ("--window", "0"),
