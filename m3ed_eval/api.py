@@ -30,9 +30,21 @@ def evaluate(data, out_dir=None, *, overwrite: bool = False, progress: bool = Fa
     from .pipeline import run_evaluation
 
     config = RunConfig.from_options(**_checked_options(run_options))
-    out = None if out_dir is None else os.fspath(out_dir)
+    for name, value in (("overwrite", overwrite), ("progress", progress)):
+        if type(value).__name__ not in ("bool", "bool_"):  # overwrite="no" would replace a folder's results
+            raise TypeError(f"evaluate(): {name} must be True or False, not {value!r}")
+    data = _path("data", data)
+    out = None if out_dir is None else _path("out_dir", out_dir)
     with compiling_note():
-        return run_evaluation(os.fspath(data), config, out, quiet=not progress, warn=_warn, overwrite=overwrite)
+        return run_evaluation(data, config, out, quiet=not progress, warn=_warn, overwrite=bool(overwrite))
+
+
+def _path(name: str, value) -> str:
+    """A str or path-like argument as a str; TypeError naming the argument otherwise."""
+    try:
+        return os.fspath(value)
+    except TypeError:
+        raise TypeError(f"evaluate(): {name} must be a path (str or os.PathLike), not {value!r}") from None
 
 
 def _warn(message: str) -> None:

@@ -50,13 +50,27 @@ def configuration_difference(doc: dict, parameters: dict, data_path, ignored=OUT
     """How config.json-like `doc` differs from this data and these parameters (`ignored` aside):
     "DATA A (now B), --flag C (now D)" for every differing option, or None when it does not differ."""
     then, now = comparable_parameters(doc.get("parameters") or {}, ignored), comparable_parameters(parameters, ignored)
-    differences = [] if doc.get("data_path") == str(data_path) else [f"DATA {doc.get('data_path')} (now {data_path})"]
+    same_data = _same_file(doc.get("data_path"), data_path)
+    differences = [] if same_data else [f"DATA {doc.get('data_path')} (now {data_path})"]
     for name in list(now) + [k for k in then if k not in now]:
         if then.get(name, "(not set)") != now.get(name, "(not set)"):
             differences.append(
                 f"--{name.replace('_', '-')} {then.get(name, '(not set)')} (now {now.get(name, '(not set)')})"
             )
     return ", ".join(differences) or None
+
+
+def _same_file(recorded, data_path) -> bool:
+    """The data a config.json names is this data: the same path, or another spelling of it (relative or
+    absolute, through a link) that reaches the same file from here."""
+    if recorded == str(data_path):
+        return True
+    if not isinstance(recorded, str):
+        return False
+    try:
+        return os.path.samefile(recorded, data_path)
+    except (OSError, ValueError):  # either gone, or a path that cannot name a file
+        return False
 
 
 def same_configuration(doc: dict, parameters: dict, data_path, ignored=OUTPUT_ONLY_OPTIONS) -> bool:

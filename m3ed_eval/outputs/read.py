@@ -211,7 +211,10 @@ def read_typed(path, required=()) -> tuple[list[str], list[dict]]:
 def load_run(folder) -> RunResult:
     """The RunResult of a run folder (what `apgame-eval run --out FOLDER` or `evaluate(..., out_dir=FOLDER)`
     wrote): summary.csv, steps.csv and config.json, typed as `evaluate` keeps them in memory."""
-    folder = Path(folder)
+    try:
+        folder = Path(folder)
+    except TypeError:
+        raise TypeError(f"load_run(): folder must be a path (str or os.PathLike), not {folder!r}") from None
     if folder_kind(folder) == "batch":
         raise InputError(
             f"{folder}: a batch folder; load_run reads one run: one of its job folders <sequence>/<noise>/seed<k>"

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -163,6 +164,26 @@ def test_evaluate_into_a_folder_writes_what_the_cli_writes(synth_sequence, cli_f
         m3ed_eval.evaluate(data, tmp_path / "api", **dict(OPTIONS, rays=32))
     replaced = m3ed_eval.evaluate(data, tmp_path / "api", overwrite=True, **dict(OPTIONS, rays=32))
     assert replaced.summary[0]["rays"] == 32 == m3ed_eval.load_run(tmp_path / "api").summary[0]["rays"]
+
+
+@pytest.mark.parametrize(
+    "arguments, needle",
+    [
+        (dict(overwrite="no"), "overwrite must be True or False, not 'no'"),
+        (dict(progress="no"), "progress must be True or False, not 'no'"),
+        (dict(data=5), "data must be a path (str or os.PathLike), not 5"),
+        (dict(out_dir=5), "out_dir must be a path (str or os.PathLike), not 5"),
+    ],
+)
+def test_evaluates_own_arguments_of_another_type_raise_naming_them(synth_sequence, tmp_path, arguments, needle):
+    # overwrite="no" replaced a folder's results of another configuration: a non-empty string is true
+    data, _ = synth_sequence
+    call = {"data": data, "out_dir": tmp_path / "out"} | arguments
+    with pytest.raises(TypeError, match=re.escape(needle)):
+        m3ed_eval.evaluate(call.pop("data"), call.pop("out_dir"), rays=16, **call)
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(TypeError, match=re.escape("load_run(): folder must be a path")):
+        m3ed_eval.load_run(5)
 
 
 def test_bad_options_raise_naming_the_option_and_write_nothing(synth_sequence, tmp_path, monkeypatch):

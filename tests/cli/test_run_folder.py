@@ -116,6 +116,27 @@ def test_another_configuration_is_refused_and_overwrite_replaces(synth_sequence,
     assert code == 0 and {r["rays"] for r in read_csv(out / "summary.csv")} == {"32"}
 
 
+def test_the_same_data_by_another_path_is_the_same_configuration(synth_sequence, tmp_path, capsys, monkeypatch):
+    # a relative DATA, then the same file by its absolute path (or through a link): the same run
+    import os
+
+    data, poses = synth_sequence
+    out = tmp_path / "run"
+    monkeypatch.chdir(data.parent)
+    quick = ["--rays", "16", "--max-range", "15", "--noise", "none", "--stop", "2", "--out", str(out)]
+    assert cli(["run", data.name, *quick], capsys)[0] == 0
+    os.symlink(data.parent, tmp_path / "linked")  # the pose file beside it, reached the same way
+    for spelling in (str(data.resolve()), str(tmp_path / "linked" / data.name)):
+        code, _, err = cli(["run", spelling, *quick], capsys)
+        assert code == 0, err
+    # another file is still another configuration
+    other = tmp_path / data.name
+    other.write_bytes(data.read_bytes())
+    (tmp_path / poses.name).write_bytes(poses.read_bytes())
+    code, _, err = cli(["run", str(other), *quick], capsys)
+    assert code == 2 and f"/linked/{data.name} (now {other})" in err, err  # the spelling the last run recorded
+
+
 # ---- one run at a time in a folder, never writing through links, no stale temporaries (issue 21) ----------
 
 QUICK = ["--rays", "16", "--max-range", "15", "--noise", "none"]
