@@ -863,6 +863,16 @@ def _top_view(vertices: dict, resolution: float) -> tuple[np.ndarray, tuple]:
     return np.where(np.isinf(top), np.nan, top), extent
 
 
+def _why_no_map(run: Path) -> str:
+    """Why a run folder holds no map: it ran without --export-map, it was cut short before its end
+    (where maps are written), or the file went since."""
+    if not run_parameters(run).get("export_map"):
+        return "rerun apgame-eval run with --export-map"
+    if any(row.get("complete") == "false" for row in _summary_rows(run)):
+        return "the run was cut short before its end, where maps are written; resume or rerun it"
+    return "the run had --export-map and the file is gone; rerun it to write the map again"
+
+
 def draw_map(plt, folder, width: float):
     """Top view of each pass's final map (occupied voxels, highest z per cell, one colour scale) and the
     sensor path; a batch: its first seed per (sequence, noise)."""
@@ -873,7 +883,7 @@ def draw_map(plt, folder, width: float):
     for group in items:
         run = group.runs[0]
         if not _map_path(run, group.noise).exists():
-            raise _not_there(f"{_map_path(run, group.noise)}: no map; rerun apgame-eval run with --export-map")
+            raise _not_there(f"{_map_path(run, group.noise)}: no map; {_why_no_map(run)}")
         vertices = read_ply_vertices(_map_path(run, group.noise))
         if len(vertices["x"]) == 0:
             raise _not_there(f"{_map_path(run, group.noise)}: no occupied voxel to draw")

@@ -236,9 +236,23 @@ def test_all_names_what_it_skips_and_map_says_which_option(result_folders, tmp_p
     for ply in run.glob("map_*.ply"):
         ply.unlink()
     code, out, err = cli(["plot", str(run), "--out", str(tmp_path / "f.svg")], capsys)
-    assert code == 0 and "wrote" in out and "skipped map" in err and "--export-map" in err
+    assert code == 0 and "wrote" in out and "skipped map" in err and "the file is gone" in err
     code, _, err = cli(["plot", str(run), "--kind", "map", "--out", str(tmp_path / "m.png")], capsys)
-    assert code == 2 and "--export-map" in err and "map_none.ply" in err and len(err.strip().splitlines()) == 1
+    assert (
+        code == 2 and "the run had --export-map" in err and "map_none.ply" in err and len(err.strip().splitlines()) == 1
+    )
+    # a run without --export-map is told the option; one cut short before its end, that it was
+    config = json.loads((run / "config.json").read_text())
+    config["parameters"]["export_map"] = False
+    (run / "config.json").write_text(json.dumps(config))
+    code, _, err = cli(["plot", str(run), "--kind", "map", "--out", str(tmp_path / "m.png")], capsys)
+    assert code == 2 and "rerun apgame-eval run with --export-map" in err, err
+    config["parameters"]["export_map"] = True
+    (run / "config.json").write_text(json.dumps(config))
+    summary = (run / "summary.csv").read_text().replace(",true", ",false")
+    (run / "summary.csv").write_text(summary)
+    code, _, err = cli(["plot", str(run), "--kind", "map", "--out", str(tmp_path / "m.png")], capsys)
+    assert code == 2 and "the run was cut short before its end, where maps are written" in err, err
 
 
 # ---------------------------------------------------------------- what each kind draws
