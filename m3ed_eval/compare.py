@@ -330,7 +330,7 @@ def compare(folders: list[FolderResults], metric: str = "mae") -> Comparison:
     return Comparison(
         metric,
         labels,
-        list(order),
+        _grouped(order),
         names,
         values,
         reductions,
@@ -340,6 +340,16 @@ def compare(folders: list[FolderResults], metric: str = "mae") -> Comparison:
         [printable(w) for w in warnings],
         intervals=intervals,
     )
+
+
+def _grouped(order: dict) -> list[tuple]:
+    """The rows by data file, then noise, then learner, each in order of first appearance: a learner that
+    only a later folder has (apg-median) sits with its data and noise, not after every other row."""
+    ranks = [{}, {}, {}]
+    for key in order:
+        for level, rank in enumerate(ranks):
+            rank.setdefault(key[level], len(rank))
+    return sorted(order, key=lambda key: tuple(rank[key[level]] for level, rank in enumerate(ranks)))
 
 
 def _folders_without(folders: list[FolderResults], metric: str) -> set[int]:

@@ -21,6 +21,7 @@ import numpy as np
 from . import limits
 from .errors import InputError
 from .formulas import display_name
+from .noise import NOISE_KINDS
 from .outputs.files import BATCH_SUMMARY, RUN_CHOICES, RUN_CONFIG, RUN_STEPS, RUN_SUMMARY
 from .schema import CALIBRATION, CALIBRATION_COLUMNS, DISPLAY_NAMES, SUMMARY_BASE
 
@@ -400,7 +401,10 @@ def groups(folder) -> list[Group]:
                 break
         if not by_key:
             raise InputError(f"{folder}: a batch folder without job folders (<sequence>/<noise>/seed<k>/steps.csv)")
-        found = [Group(f"{sequence} / {noise}", jobs, noise) for (sequence, noise), jobs in by_key.items()]
+        # sequences by name, their noise types in a run's order (none, gaussian, impulse), not by name
+        rank = {kind: i for i, kind in enumerate(NOISE_KINDS)}
+        keys = sorted(by_key, key=lambda key: (key[0], rank.get(key[1], len(rank)), key[1]))
+        found = [Group(f"{sequence} / {noise}", by_key[(sequence, noise)], noise) for sequence, noise in keys]
     if len(found) > limits.MAX_PLOT_PANELS:
         raise InputError(f"{folder}: more than {limits.MAX_PLOT_PANELS} panels to draw, over the limit of one figure")
     return found

@@ -454,3 +454,16 @@ def test_candidates_count_only_for_the_choice_columns():
     assert parameter_warnings(["a", "b"], origins, keys_of, {("file",): "d"}, "mae") == []
     (line,) = parameter_warnings(["a", "b"], origins, keys_of, {("file",): "d"}, "choice_regret")
     assert line == "the folders differ in candidates on d: a 0, b 2"
+
+
+def test_a_learner_only_a_later_folder_has_sits_with_its_data_and_noise(tmp_path, capsys):
+    a = _summary_folder(tmp_path, "a", [("s", "none", "baseline", "0.5"), ("s", "none", "apg", "0.2"),
+                                        ("s", "impulse", "baseline", "0.6"), ("s", "impulse", "apg", "0.3")])  # fmt: skip
+    b = _summary_folder(tmp_path, "b", [("s", "none", "baseline", "0.5"), ("s", "none", "apg-median", "0.1"),
+                                        ("s", "impulse", "baseline", "0.6"), ("s", "impulse", "apg-median", "0.2")])  # fmt: skip
+    target = tmp_path / "t.csv"
+    code, _, err = cli(["compare", str(a), str(b), "--csv", str(target)], capsys)
+    assert code == 0, err
+    rows = [(r["noise"], r["learner"]) for r in read_csv(target)]
+    assert rows == [("none", "baseline"), ("none", "apg"), ("none", "apg-median"),
+                    ("impulse", "baseline"), ("impulse", "apg"), ("impulse", "apg-median")]  # fmt: skip

@@ -943,3 +943,20 @@ def test_a_run_without_calibration_files_is_skipped_by_all(folders, tmp_path, ca
     code, out, err = cli(["plot", str(run), "--out", str(tmp_path / "f.png")], capsys)
     assert code == 0 and "skipped calibration" in err and "calibration_none.csv" in err
     assert not (tmp_path / "f_calibration.png").exists()
+
+
+def test_a_batch_draws_its_noise_types_in_a_runs_order(result_folders, tmp_path):
+    # by name, impulse came before none
+    from m3ed_eval.plots import groups
+
+    batch = result_folders["batch"]
+    job = next(batch.glob("*/none/seed0"))
+    fake = tmp_path / "batch"
+    fake.mkdir()
+    shutil.copy(batch / "batch_summary.csv", fake / "batch_summary.csv")
+    for sequence in ("b_seq", "a_seq"):
+        for noise in ("impulse", "none", "gaussian"):
+            shutil.copytree(job, fake / sequence / noise / "seed0")
+    assert [g.title for g in groups(fake)] == [
+        f"{s} / {n}" for s in ("a_seq", "b_seq") for n in ("none", "gaussian", "impulse")
+    ]
