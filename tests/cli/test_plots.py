@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from cli_helpers import cells_tolerance, cli, cli_peak_rss, exit_code, read_csv
 
-from m3ed_eval import limits
+from m3ed_eval import limits, plots
 from m3ed_eval.plots import (
     KINDS,
     figure,
@@ -651,6 +651,8 @@ def test_hostile_steps_files_are_one_line_naming_the_file(folders, tmp_path, cap
 
 def test_csv_rows_past_the_limit_are_refused(folders, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(limits, "MAX_CSV_ROWS", 5)  # steps.csv holds 12 rows
+    # a figure of this run drawn earlier in this process left its steps in the per-file cache
+    plots._cached_steps.cache_clear()
     code, _, err = cli(
         ["plot", str(folders["run"]), "--kind", "error", "--window", "2", "--out", str(tmp_path / "e.png")], capsys
     )
