@@ -580,6 +580,8 @@ def _hindsight_curve(group: Group, params: dict, window: int):
 
 def draw_error(plt, folder, width: float, x: str = "step", window: int = 10):
     """Each learner's error over time (rolling mean; a batch: mean ± std over seeds), hindsight's own too."""
+    import matplotlib.ticker as ticker
+
     items = groups(folder)
     fig, axes = _figure(plt, len(items), width, PANEL_MIN_IN, 0.72)
     for group, (ax,) in zip(items, axes):
@@ -594,12 +596,18 @@ def draw_error(plt, folder, width: float, x: str = "step", window: int = 10):
         if curves and isinstance(curves[0], np.ndarray):
             mean, std = _mean_std(curves)
             _band(ax, xs_all[: len(mean)], mean, std, "hindsight", label, len(mean) + 1)
+            if len(mean) == 1:  # a one-step pass: a line of one point shows nothing, a mark does
+                ax.lines[-1].set_marker("o")
         elif curves:
             ax.axhline(float(np.mean(curves)), label=label, linewidth=1.2, **_style("hindsight"))
         what = "per ray" if params["level"] == "ray" else "per view"
         seeds = f", {group.seeds} (mean ± std)" if len(group.runs) > 1 else ""
         ax.set_title(f"{group.title}{seeds}\nrolling mean of the last {window} steps", fontsize="small")
         ax.set_xlabel(X_LABELS[x])
+        if x == "step":  # steps are whole: a short pass got ticks at 2.5, one step an axis of -0.04 .. 0.04
+            ax.xaxis.set_major_locator(ticker.MaxNLocator(integer=True, min_n_ticks=1))
+            if 0 < len(xs_all) < 10:
+                ax.set_xlim(float(xs_all[0]) - 0.5, float(xs_all[-1]) + 0.5)
         ax.set_ylabel(f"error {what} ({_unit(params)})")
         ax.set_ylim(bottom=0)
         ax.grid(True, alpha=0.3)

@@ -173,6 +173,25 @@ def test_every_kind_fits_any_width_with_three_noise_types_across(folders, where,
         plt.close(fig)
 
 
+def test_a_one_scan_run_shows_hindsight_and_whole_steps(result_folders, tmp_path):
+    # a one-step pass: hindsight's line was a single point without a mark (in the legend, nowhere to
+    # be seen), and a short pass got ticks at half steps
+    import matplotlib.pyplot as plt
+
+    out = tmp_path / "one"
+    assert exit_code(["-q", "run", str(result_folders["data"]), *"--rays 16 --max-range 15 --noise none --stop 1".split(),
+                      "--out", str(out)]) == 0  # fmt: skip
+    fig = figure(out, "error", 7.0)
+    try:
+        (ax,) = fig.axes
+        (hindsight,) = [line for line in ax.get_lines() if line.get_label().startswith("Hindsight")]
+        assert len(hindsight.get_xdata()) == 1 and hindsight.get_marker() == "o"
+        ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
+        assert ticks and all(float(t).is_integer() for t in ticks)
+    finally:
+        plt.close(fig)
+
+
 def test_a_run_of_baseline_alone_draws_what_it_has_and_skips_the_rest(folders, tmp_path, capsys):
     import matplotlib.pyplot as plt
 
