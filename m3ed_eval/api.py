@@ -31,7 +31,7 @@ def evaluate(data, out_dir=None, *, overwrite: bool = False, progress: bool = Fa
 
     config = RunConfig.from_options(**_checked_options(run_options))
     for name, value in (("overwrite", overwrite), ("progress", progress)):
-        if type(value).__name__ not in ("bool", "bool_"):  # overwrite="no" would replace a folder's results
+        if not _is_bool(value):  # overwrite="no" would replace a folder's results
             raise TypeError(f"evaluate(): {name} must be True or False, not {value!r}")
     data = _path("data", data)
     out = None if out_dir is None else _path("out_dir", out_dir)
@@ -68,17 +68,22 @@ def _checked_options(options: dict) -> dict:
     return checked
 
 
+def _is_bool(value) -> bool:
+    """Python's bool or numpy's."""
+    return type(value).__name__ in ("bool", "bool_")
+
+
 def _of_kind(spec, value):
     """`value` as option `spec` takes it; OptionError when it is of another type."""
     if value is None and spec.default is None:
         return None
     kind = spec.kind
     if kind == "bool":
-        if type(value).__name__ not in ("bool", "bool_"):  # numpy's bool too
+        if not _is_bool(value):
             raise OptionError(spec.name, repr(value), "True or False")
         return bool(value)
     if kind in ("int", "float"):
-        if isinstance(value, (str, bytes)) or type(value).__name__ in ("bool", "bool_"):
+        if isinstance(value, (str, bytes)) or _is_bool(value):
             raise OptionError(spec.name, repr(value), f"a number ({kind})")
         return value  # the section's check names a value that is not a number or out of range
     if kind == "path":

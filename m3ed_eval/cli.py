@@ -200,11 +200,11 @@ def _check_out_prefix(out_prefix: str, overwrite: bool) -> None:
     from pathlib import Path
 
     from .datasets.m3ed import DATA_SUFFIX, POSE_SUFFIX
+    from .outputs.write import created_folders
 
     targets = [Path(f"{out_prefix}{suffix}") for suffix in (DATA_SUFFIX, POSE_SUFFIX)]
-    folder = targets[0].parent
-    while not folder.exists() and folder != folder.parent:  # the folders the writer would make
-        folder = folder.parent
+    made = created_folders(targets[0].parent)  # the folders the writer would make; the first that is there:
+    folder = made[-1].parent if made else targets[0].parent
     if not folder.is_dir():
         raise InputError(f"{out_prefix}: {folder} is not a folder; choose another OUT_PREFIX")
     if not os.access(folder, os.W_OK | os.X_OK):

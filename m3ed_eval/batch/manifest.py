@@ -7,7 +7,6 @@ from __future__ import annotations
 import glob
 import itertools
 import os
-import re
 import stat
 import tomllib
 from dataclasses import dataclass, field
@@ -15,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..config import option_specs
-from ..errors import InputError
+from ..errors import InputError, printable
 from ..limits import MAX_BATCH_JOBS, MAX_MANIFEST_BYTES
 from ..outputs.files import BATCH_SUMMARY
 
@@ -31,9 +30,6 @@ PATH_OPTIONS = tuple(spec.name for spec in option_specs() if spec.kind == "path"
 # temporary files of atomic writes.
 FAILURES_FILE, MANIFEST_COPY = "failures.csv", "manifest.toml"
 RESERVED_NAMES = (BATCH_SUMMARY, FAILURES_FILE, MANIFEST_COPY)
-# what a sequence's folder name may not hold: path separators, and control characters (NUL cannot
-# be in a file name at all; the others would drive a terminal showing the folder)
-_BAD_NAME = re.compile(r"[/\\\x00-\x1f\x7f-\x9f]")
 
 
 def _run_option_kinds() -> dict[str, str]:
@@ -264,7 +260,10 @@ def load_manifest(path) -> Manifest:
         paths = _data_paths(manifest, table, entry["data"])
         name = entry.get("name")
         if name is not None:
-            if not isinstance(name, str) or not name or name in (".", "..") or _BAD_NAME.search(name):
+            # control characters are what printable() escapes (NUL cannot be in a file name at all; the
+            # others would drive a terminal showing the folder)
+            bad = not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in "/\\")
+            if bad or printable(name) != name:
                 raise InputError(
                     f"{manifest}: {table}: name = {name!r}: expected a folder name without slashes or control characters"
                 )

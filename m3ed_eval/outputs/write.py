@@ -51,8 +51,9 @@ def check_writable(out_dir: str | Path) -> Path:
 
 
 def created_folders(out_dir: str | Path) -> list[Path]:
-    """The folders that creating `out_dir` would make, deepest first (empty when it exists)."""
-    missing, folder = [], Path(out_dir).absolute()
+    """The folders that creating `out_dir` would make, deepest first (empty when it exists), spelt as
+    `out_dir` is (a relative path ends at ".", which exists)."""
+    missing, folder = [], Path(out_dir)
     while not folder.exists() and folder != folder.parent:
         missing.append(folder)
         folder = folder.parent

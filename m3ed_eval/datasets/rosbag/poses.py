@@ -217,9 +217,10 @@ class TfTree:
         for parent, child, _ in links:
             key = (parent, child)
             if key in self.dynamic:
-                ts, mats = samples_to_poses(self.dynamic[key], f"{self.path}: TF {parent} -> {child}")
+                source = f"{self.path}: TF {parent} -> {child}"
+                ts, mats = samples_to_poses(self.dynamic[key], source)
                 if len(np.unique(ts)) >= 2:
-                    tables[key] = table_from_samples(ts, mats, None, f"{self.path}: TF {parent} -> {child}")
+                    tables[key] = table_from_samples(ts, mats, None, source)
                 else:
                     constant[key] = mats[-1]
             else:
