@@ -1226,7 +1226,7 @@ def fit_texts(fig, rounds: int = 3) -> None:
     wider than their panel (they would run into the next one), then lay the figure out again: a narrow
     --width, or three noise types across, would otherwise cut them off."""
     for _ in range(rounds):
-        fig.canvas.draw()  # constrained layout places everything on a draw
+        fig.draw_without_rendering()  # constrained layout places everything on a draw; no pixels needed
         renderer, canvas = fig.canvas.get_renderer(), fig.bbox
         candidates = [(fig._suptitle, canvas.width, False)] if fig._suptitle is not None else []
         for ax in fig.axes:
